@@ -1,0 +1,3 @@
+"""buol: panoptic 3D scene reconstruction from a single image (BUOL, CVPR 2023, and baselines)."""
+
+__version__ = "0.1.0"
