@@ -1,0 +1,43 @@
+# Set-up on a fresh machine: `make train` (main job) and `make test` (test suite).
+# Both create/update the virtual environment they need.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+ARGS ?=
+
+.PHONY: help install train test test-all lint format bench ablations clean
+
+help:  ## list targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $@
+
+install: $(VENV)/.installed  ## create/update the virtual environment
+
+train: install  ## BUOL end to end on the embedded synthetic benchmark (ARGS="model=bu ...")
+	$(PY) train.py $(ARGS)
+
+test: install  ## the default (fast) test suite
+	$(PY) -m pytest -q $(ARGS)
+
+test-all: install  ## every test, slow ones included
+	$(PY) -m pytest -q -m "slow or not slow" $(ARGS)
+
+lint: install  ## ruff
+	$(VENV)/bin/ruff check src tests benchmarks ablations train.py
+
+format: install
+	$(VENV)/bin/ruff format src tests benchmarks ablations train.py
+
+bench: install  ## speed/memory benchmarks (figures quoted in the README)
+	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done
+
+ablations: install  ## the paper's ablation tables on the synthetic benchmark (2 CPU cores)
+	$(PY) -m ablations.run $(ARGS)
+
+clean:
+	rm -rf outputs multirun .pytest_cache

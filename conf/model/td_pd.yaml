@@ -1,0 +1,16 @@
+# TD-PD: top-down baseline (Dahnert et al. + Panoptic-DeepLab): 2D instance masks lifted into
+# K instance channels; instances are read off the channel argmax.
+defaults:
+  - stage2d: default
+  - stage3d: default
+  - _self_
+name: td_pd
+stage3d:
+  lifting:
+    mode: instance
+    assignment: random
+    num_channels: 16
+  model:
+    fusion: instance
+    instance_channels: 16
+  grouping: channels

@@ -1,0 +1,44 @@
+# Entry config of `python train.py`: the 2D stage (cached), the 3D stage with the 2D model
+# frozen, then the test split. Pick a variant with model=td_pd|bu|bu_3d|buol and, for td_pd, an
+# instance-channel assignment with assignment=random|category.
+defaults:
+  - _self_
+  - paths: default
+  - data: synthetic
+  - model: buol
+  - assignment: null
+  - trainer: default
+  - logger: default
+  - experiment: null
+  - debug: null
+
+seed: 0
+# all: 2D stage then 3D stage then test; 2d / 3d: only that stage (3d needs a 2D checkpoint).
+stage: all
+# A 2D checkpoint to use instead of training / reusing the cached one.
+ckpt_2d: null
+# Resume an interrupted run from a Lightning checkpoint of either stage (detected from the file).
+ckpt_path: null
+# Reuse a cached 2D checkpoint trained with the same 2D config, data and seed.
+cache_2d: true
+# Value returned to Hydra sweepers.
+optimized_metric: test/prq
+
+# Training budget per stage (merged into the trainer config of that stage).
+budget:
+  stage2d:
+    max_epochs: 4
+  stage3d:
+    max_epochs: 2
+
+hydra:
+  run:
+    dir: ${paths.log_dir}/runs/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: ${paths.log_dir}/multiruns/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}_${model.name}_${hydra.job.override_dirname}
+  job:
+    chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [seed, model, paths.log_dir]

@@ -1,0 +1,13 @@
+_target_: lightning.Trainer
+accelerator: auto
+devices: 1
+precision: 32-true
+log_every_n_steps: 10
+enable_progress_bar: true
+fast_dev_run: false
+deterministic: false
+gradient_clip_val: null
+limit_train_batches: null
+limit_val_batches: null
+limit_test_batches: null
+num_sanity_val_steps: 0

@@ -1,0 +1,41 @@
+"""Pieces shared by the two LightningModules: loss checking, optimizer wiring, metric logging."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import torch
+from torch import Tensor
+
+
+def total_loss(losses: Mapping[str, Tensor]) -> Tensor:
+    """Sum of the named losses; stops with a message naming every non-finite loss."""
+    bad = [name for name, value in losses.items() if not torch.isfinite(value).all()]
+    if bad:
+        values = ", ".join(f"{name}={losses[name].detach().float().item():.4g}" for name in bad)
+        raise FloatingPointError(
+            f"non-finite loss: {values}. Lower the learning rate or check the inputs of these terms."
+        )
+    return torch.stack([value for value in losses.values()]).sum()
+
+
+def build_optimizers(
+    parameters,
+    optimizer: Callable[..., torch.optim.Optimizer],
+    scheduler: Callable[..., object] | None,
+    total_steps: int,
+) -> dict:
+    """Optimizer from its partial and an optional per-step scheduler.
+
+    Polynomial schedulers get ``total_iters`` = the trainer's step budget when not configured.
+    """
+    opt = optimizer(params=[p for p in parameters if p.requires_grad])
+    if scheduler is None:
+        return {"optimizer": opt}
+    kwargs = {}
+    keywords = getattr(scheduler, "keywords", {})
+    func = getattr(scheduler, "func", None)
+    if func is torch.optim.lr_scheduler.PolynomialLR and "total_iters" not in keywords:
+        kwargs["total_iters"] = max(int(total_steps), 1)
+    sched = scheduler(opt, **kwargs)
+    return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

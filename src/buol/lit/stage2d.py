@@ -1,0 +1,103 @@
+"""The 2D stage: trains the 2D model (semantics, centers, offsets, depth, multi-plane occupancy)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor, nn
+from torchmetrics import MeanMetric
+
+from buol.lit.common import build_optimizers, total_loss
+
+STAGE_KEY = "buol_stage"
+
+
+class Stage2D(L.LightningModule):
+    """LightningModule of the 2D stage.
+
+    Args:
+        model: the 2D model (``buol.models.Model2D``).
+        loss: its loss (``buol.models.Loss2D``), returning named, weighted terms.
+        optimizer: partial optimizer factory.
+        scheduler: partial LR scheduler factory, stepped every iteration, or None.
+        model_config: the config the 2D model was built from; stored in the checkpoint so the
+            3D stage can rebuild the frozen 2D model from the checkpoint alone.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        loss: nn.Module,
+        optimizer: Callable[..., torch.optim.Optimizer],
+        scheduler: Callable[..., Any] | None = None,
+        model_config: dict | None = None,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["model", "loss", "optimizer", "scheduler"])
+        self.model, self.loss = model, loss
+        self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
+        self.val_loss, self.test_loss = MeanMetric(), MeanMetric()
+        self.val_depth_abs, self.val_semantic_acc = MeanMetric(), MeanMetric()
+
+    def forward(self, image: Tensor) -> dict[str, Tensor]:
+        return self.model(image)
+
+    def model_step(self, batch: dict) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+        outputs = self.model(batch["image"])
+        return self.loss(outputs, batch), outputs
+
+    def training_step(self, batch: dict, batch_idx: int) -> Tensor:
+        losses, _ = self.model_step(batch)
+        loss = total_loss(losses)
+        bs = batch["image"].shape[0]
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=bs)
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
+        return loss
+
+    def _eval_step(self, batch: dict, prefix: str, loss_metric: MeanMetric) -> None:
+        losses, outputs = self.model_step(batch)
+        loss_metric.update(total_loss(losses).detach())
+        depth, gt = outputs["depth"][:, 0], batch["depth"]
+        valid = gt > 0
+        if valid.any():
+            self.val_depth_abs.update((depth - gt).abs()[valid].mean())
+        pred = outputs["semantic2d"].argmax(1)
+        labelled = batch["semantic2d"] > 0
+        if labelled.any():
+            self.val_semantic_acc.update((pred == batch["semantic2d"])[labelled].float().mean())
+        self.log(f"{prefix}/loss", loss_metric, prog_bar=True, batch_size=gt.shape[0])
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "val", self.val_loss)
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "test", self.test_loss)
+
+    def _log_quality(self, prefix: str) -> None:
+        # Depth error (metres) and pixel accuracy on labelled pixels: 2D-stage health, not PRQ.
+        if self.val_depth_abs.update_count:
+            self.log(f"{prefix}/depth_abs_m", self.val_depth_abs.compute())
+        if self.val_semantic_acc.update_count:
+            self.log(f"{prefix}/semantic_acc", self.val_semantic_acc.compute())
+        self.val_depth_abs.reset()
+        self.val_semantic_acc.reset()
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_quality("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_quality("test")
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint[STAGE_KEY] = "2d"
+
+    def configure_optimizers(self) -> dict:
+        return build_optimizers(
+            self.parameters(),
+            self.optimizer_factory,
+            self.scheduler_factory,
+            self.trainer.estimated_stepping_batches,
+        )

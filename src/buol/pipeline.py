@@ -1,0 +1,154 @@
+"""Orchestration of `python train.py`: 2D stage (cached), 3D stage with the 2D model frozen, test.
+
+Kept out of ``train.py`` so that tests and sweeps can call :func:`run` with a composed config.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from pathlib import Path
+
+import hydra
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
+from omegaconf import DictConfig, OmegaConf
+
+from buol.lit.stage2d import STAGE_KEY
+from buol.lit.variants import check_combination
+from buol.report import format_table
+
+log = logging.getLogger("buol")
+
+
+def _container(node) -> dict:
+    return OmegaConf.to_container(node, resolve=True)
+
+
+def stage2d_key(cfg: DictConfig) -> str:
+    """Hash of everything that determines the 2D checkpoint: 2D config, data, seed, budget."""
+    data = {k: v for k, v in _container(cfg.data).items() if k not in {"num_workers", "batch_size"}}
+    trainer = {k: v for k, v in _container(cfg.trainer).items() if k != "enable_progress_bar"}
+    payload = {
+        "stage2d": _container(cfg.model.stage2d),
+        "data": data,
+        "seed": cfg.seed,
+        "budget": _container(cfg.budget.stage2d),
+        "trainer": trainer,
+    }
+    return hashlib.sha1(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def checkpoint_stage(path: str | Path) -> str:
+    """Which stage ('2d' or '3d') wrote a Lightning checkpoint; clear error if neither."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # noqa: BLE001 - any unpickling failure means a broken file
+        raise ValueError(f"checkpoint {path} cannot be read: {err}") from err
+    stage = ckpt.get(STAGE_KEY)
+    if stage not in {"2d", "3d"}:
+        raise ValueError(f"checkpoint {path} was not written by buol's Stage2D or Stage3D")
+    return stage
+
+
+def _trainer(cfg: DictConfig, stage: str, output_dir: Path, logger) -> L.Trainer:
+    budget = _container(cfg.budget[f"stage{stage}"])
+    ckpt = ModelCheckpoint(dirpath=output_dir / f"checkpoints_{stage}", save_last=True)
+    return hydra.utils.instantiate(
+        cfg.trainer, **budget, callbacks=[ckpt], logger=logger, default_root_dir=str(output_dir)
+    )
+
+
+def _loggers(cfg: DictConfig, stage: str) -> list:
+    if not cfg.get("logger"):
+        return []
+    loggers = []
+    for name, conf in cfg.logger.items():
+        extra = {"name": f"{cfg.model.name}-{stage}"} if "Wandb" in conf._target_ else {}
+        if "CSV" in conf._target_:
+            extra = {"name": f"csv_{stage}"}
+        loggers.append(hydra.utils.instantiate(conf, **extra))
+    return loggers
+
+
+def _finish_loggers(loggers: list) -> None:
+    for logger in loggers:
+        experiment = getattr(logger, "_experiment", None)
+        if experiment is not None and hasattr(experiment, "finish"):
+            experiment.finish()  # separate wandb runs per stage and per multirun job
+
+
+def _publish(src: Path, dst: Path) -> None:
+    """Copy a checkpoint to the cache atomically: a crash never leaves a truncated file."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_suffix(f".tmp{os.getpid()}")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path:
+    """Train (or reuse) the 2D model; returns the path of its checkpoint."""
+    if cfg.ckpt_2d:
+        if checkpoint_stage(cfg.ckpt_2d) != "2d":
+            raise ValueError(f"ckpt_2d={cfg.ckpt_2d} is a 3D-stage checkpoint, not a 2D one")
+        return Path(cfg.ckpt_2d)
+    cached = Path(cfg.paths.cache_dir) / "stage2d" / stage2d_key(cfg) / "model2d.ckpt"
+    if cfg.cache_2d and cached.is_file() and not cfg.trainer.fast_dev_run:
+        log.info("reusing cached 2D checkpoint %s", cached)
+        return cached
+    module = hydra.utils.instantiate(
+        cfg.model.stage2d, model_config=_container(cfg.model.stage2d.model)
+    )
+    loggers = _loggers(cfg, "2d")
+    trainer = _trainer(cfg, "2d", output_dir, loggers)
+    resume = cfg.ckpt_path if cfg.ckpt_path and checkpoint_stage(cfg.ckpt_path) == "2d" else None
+    trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
+    _finish_loggers(loggers)
+    final = output_dir / "model2d.ckpt"
+    trainer.save_checkpoint(final)
+    if cfg.cache_2d and not cfg.trainer.fast_dev_run:
+        _publish(final, cached)
+    return final
+
+
+def train_3d(cfg: DictConfig, datamodule, output_dir: Path, ckpt_2d: Path) -> dict[str, float]:
+    """Train the 3D stage on a frozen 2D model and test it; returns the test metrics."""
+    module = hydra.utils.instantiate(
+        cfg.model.stage3d,
+        model2d_checkpoint=str(ckpt_2d),
+        expected_model2d=_container(cfg.model.stage2d.model),
+        class_names=None,
+    )
+    loggers = _loggers(cfg, "3d")
+    trainer = _trainer(cfg, "3d", output_dir, loggers)
+    resume = cfg.ckpt_path if cfg.ckpt_path and checkpoint_stage(cfg.ckpt_path) == "3d" else None
+    trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
+    trainer.test(module, datamodule=datamodule)
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("test/")}
+    _finish_loggers(loggers)
+    return metrics
+
+
+def run(cfg: DictConfig) -> float | None:
+    """The whole pipeline; returns ``cfg.optimized_metric`` for sweepers."""
+    check_combination(cfg.model.name, cfg.model.stage3d.lifting.assignment)
+    L.seed_everything(cfg.seed, workers=True)
+    output_dir = Path(cfg.paths.output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    datamodule = hydra.utils.instantiate(cfg.data)
+    ckpt_2d = train_2d(cfg, datamodule, output_dir)
+    if cfg.stage == "2d":
+        return None
+    metrics = train_3d(cfg, datamodule, output_dir, ckpt_2d)
+    table = format_table(metrics, prefix="test/")
+    print(table)
+    (output_dir / "test_metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    (output_dir / "test_table.md").write_text(table + "\n")
+    return metrics.get(cfg.optimized_metric)
