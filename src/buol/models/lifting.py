@@ -1,0 +1,366 @@
+"""Lifting of the 2D predictions into the frustum voxel grid (BUOL, BU, BU-3D, TD-PD).
+
+Every valid frustum voxel sees one pixel of the lifting image (``FrustumGrid.projection``); the
+lifting gathers 2D maps at that pixel and scatters them into the dense volume, inside a region
+that depends on the mode:
+
+- ``"occupancy"`` (BUOL, paper eq. 2-3 as in the official code): voxels whose depth plane p
+  satisfies ``p > plane(d) - front_margin`` and, with ``far_bound="room"``,
+  ``p < plane(d_room) + back_margin`` (``room_layout_depth``); ``far_bound="frustum"`` lifts to
+  the end of the frustum instead. Channels: semantic softmax, sigmoid multi-plane occupancy at
+  (p, pixel), depth code.
+- ``"surface"`` (BU, BU-3D; Dahnert et al.): voxels with ``|z - d| <= surface_band * voxel_size``
+  (z-depth along the voxel's pixel ray). Channels: semantic softmax, depth code.
+- ``"instance"`` (TD-PD): the same band; the 2D instance masks become one-hot channels
+  (``buol.models.instance_channels``), plus the semantics when given.
+
+The predicted depth d is detached (official code); softmax and sigmoid keep their gradients.
+All channels are 0 outside the lifted region (``mask``).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from buol.classes import CEILING, FLOOR, WALL
+from buol.geometry import FrustumGrid, Intrinsics, VoxelProjection
+from buol.models.instance_channels import assign_instance_channels
+
+LiftingMode = Literal["occupancy", "surface", "instance"]
+
+
+def _first_nonzero(values: torch.Tensor, *, from_end: bool) -> torch.Tensor:
+    """(B, n) -> (B,) the first non-zero entry from the start (or end), 0 when there is none."""
+    if from_end:
+        values = values.flip(1)
+    index = (values != 0).to(torch.uint8).argmax(1, keepdim=True)
+    return values.gather(1, index).squeeze(1)
+
+
+def _fill_gaps(values: torch.Tensor) -> torch.Tensor:
+    """Zeros of (B, n) non-negative vectors filled as the official ``find_none`` does.
+
+    The official loop visits zeros left to right, writing max(min of the non-zeros on the left,
+    min of the non-zeros on the right) back in place, so earlier fills count as left values. In
+    closed form: when the vector starts with a zero, every left minimum becomes the global
+    minimum (the leading zeros are filled with it); otherwise it is the prefix minimum.
+    """
+    inf = torch.full_like(values, float("inf"))
+    nonzero = values != 0
+    masked = torch.where(nonzero, values, inf)
+    prefix = torch.cat((inf[:, :1], masked.cummin(1).values[:, :-1]), 1)
+    suffix = masked.flip(1).cummin(1).values.flip(1)
+    suffix = torch.cat((suffix[:, 1:], inf[:, :1]), 1)
+    global_min = masked.amin(1, keepdim=True).expand_as(values)
+    left = torch.where(~nonzero[:, :1], global_min, prefix)
+    left, right = (torch.where(t.isinf(), torch.zeros_like(t), t) for t in (left, suffix))
+    return torch.where(nonzero, values, torch.maximum(left, right))
+
+
+def room_layout_depth(
+    depth: torch.Tensor,
+    semantic: torch.Tensor,
+    *,
+    layout_classes: tuple[int, ...] = (WALL, FLOOR, CEILING),
+    erosion: int = 5,
+) -> torch.Tensor:
+    """Per-pixel far bound from the room layout (official code, reference §7.2).
+
+    Layout pixels (eroded by an ``erosion`` x ``erosion`` min-pool) keep their depth; zeros in the
+    border rows/columns take the first non-zero row/column maximum from that side; then
+    d_room(v, u) = min(col_max[u], row_max[v]) after filling zero gaps of both vectors.
+
+    Args:
+        depth: (B, h, w) float32 predicted depth, metres.
+        semantic: (B, h, w) int64 predicted category per pixel.
+        layout_classes: categories that bound the room (wall, floor, ceiling).
+        erosion: odd min-pool size.
+
+    Returns:
+        (B, h, w) float32 depth bound, metres; 0 where the frame has no layout pixel at all.
+    """
+    layout = torch.isin(semantic, torch.tensor(layout_classes, device=semantic.device))
+    eroded = -F.max_pool2d(-layout[:, None].float(), erosion, 1, erosion // 2)[:, 0]
+    room = depth * (eroded > 0.5)
+    row_max, col_max = room.amax(2), room.amax(1)  # (B, h), (B, w)
+    padded = room.clone()
+    for rows, index, from_end in ((True, 0, False), (True, -1, True), (False, 0, False),
+                                  (False, -1, True)):
+        line = room[:, index, :] if rows else room[:, :, index]
+        fill = _first_nonzero(row_max if rows else col_max, from_end=from_end)[:, None]
+        line = torch.where(line == 0, fill, line)
+        if rows:
+            padded[:, index, :] = line
+        else:
+            padded[:, :, index] = line
+    col, row = _fill_gaps(padded.amax(1)), _fill_gaps(padded.amax(2))
+    return torch.minimum(col[:, None, :], row[:, :, None])
+
+
+class Lifting(nn.Module):
+    """Back-projection of the 2D predictions into a dense (G, G, G) frustum volume.
+
+    No learnable parameters. Frustum projections are cached per intrinsic (LRU of
+    ``cache_size`` entries, ~100 MB each at 256^3), so per-frame intrinsics (Matterport) work.
+
+    Args:
+        mode: ``"occupancy"`` (BUOL), ``"surface"`` (BU, BU-3D) or ``"instance"`` (TD-PD).
+        grid_size, voxel_size, depth_min, depth_max, num_planes, plane_depth: the frustum grid
+            (see ``FrustumGrid``; voxel_size and depths in metres).
+        front_margin: occupancy mode, planes lifted in front of the predicted depth's plane
+            (p > plane(d) - front_margin; 3 in the official code, 1 gives the paper's z >= d).
+        back_margin: occupancy mode, planes lifted behind the room bound.
+        far_bound: occupancy mode, ``"room"`` (official, default; frames without any layout
+            pixel lift almost nothing, as in the official code) or ``"frustum"``.
+        layout_classes: categories of the room layout for ``far_bound="room"``.
+        surface_band: surface/instance modes, half-width of the band, voxels (3, Dahnert).
+        num_channels: K instance channels of the instance mode (16); output has K + 1.
+        assignment: ``"semantic"`` (deterministic semantic channels; occupancy and surface
+            modes) or, for the instance mode, ``"random"`` / ``"category"`` instance channels;
+            None picks ``"semantic"`` or ``"random"`` by mode.
+        plane_depth_code: quantise the depth code to planes, (p - plane(d)) * plane_depth / M,
+            as the official code does; default the continuous z - d of the design contract.
+        cache_size: number of intrinsics whose projection is cached.
+    """
+
+    def __init__(
+        self,
+        *,
+        mode: LiftingMode = "occupancy",
+        grid_size: int = 256,
+        voxel_size: float = 0.03,
+        depth_min: float = 0.4,
+        depth_max: float = 6.0,
+        num_planes: int = 100,
+        plane_depth: float = 6.0,
+        front_margin: int = 3,
+        back_margin: int = 5,
+        far_bound: Literal["room", "frustum"] = "room",
+        layout_classes: tuple[int, ...] = (WALL, FLOOR, CEILING),
+        surface_band: float = 3.0,
+        num_channels: int = 16,
+        assignment: Literal["semantic", "random", "category"] | None = None,
+        plane_depth_code: bool = False,
+        cache_size: int = 4,
+    ) -> None:
+        super().__init__()
+        if mode not in ("occupancy", "surface", "instance"):
+            raise ValueError(f"mode must be occupancy, surface or instance, got {mode!r}")
+        if far_bound not in ("room", "frustum"):
+            raise ValueError(f"far_bound must be 'room' or 'frustum', got {far_bound!r}")
+        if surface_band < 0 or num_channels < 1 or cache_size < 1:
+            raise ValueError("need surface_band >= 0, num_channels >= 1 and cache_size >= 1")
+        if assignment is None:
+            assignment = "random" if mode == "instance" else "semantic"
+        allowed = ("random", "category") if mode == "instance" else ("semantic",)
+        if assignment not in allowed:
+            raise ValueError(f"assignment {assignment!r} does not fit mode {mode!r}; "
+                             f"expected one of {allowed}")
+        self.mode, self.far_bound, self.assignment = mode, far_bound, assignment
+        self.grid_kwargs = dict(grid_size=grid_size, voxel_size=voxel_size, depth_min=depth_min,
+                                depth_max=depth_max, num_planes=num_planes,
+                                plane_depth=plane_depth)
+        self.front_margin, self.back_margin = front_margin, back_margin
+        self.layout_classes = tuple(layout_classes)
+        self.surface_band, self.num_channels = surface_band, num_channels
+        self.plane_depth_code, self.cache_size = plane_depth_code, cache_size
+        self._cache: OrderedDict[tuple, tuple[FrustumGrid, VoxelProjection]] = OrderedDict()
+
+    def grid(self, intrinsic: torch.Tensor, width: int, height: int) -> FrustumGrid:
+        """The FrustumGrid of one (3, 3) intrinsic at the lifting resolution."""
+        return self._projection(intrinsic, width, height, torch.device("cpu"))[0]
+
+    def _projection(
+        self, intrinsic: torch.Tensor, width: int, height: int, device: torch.device
+    ) -> tuple[FrustumGrid, VoxelProjection]:
+        fx, fy, cx, cy = (float(intrinsic[i, j]) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
+        key = (round(fx, 4), round(fy, 4), round(cx, 4), round(cy, 4), width, height, str(device))
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        grid = FrustumGrid(Intrinsics(fx, fy, cx, cy, width, height), **self.grid_kwargs)
+        proj = grid.projection
+        proj = VoxelProjection(*(getattr(proj, f).to(device) for f in
+                                 ("voxel", "pixel", "depth", "plane", "u", "v")))
+        self._cache[key] = (grid, proj)
+        if len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return grid, proj
+
+    def forward(
+        self,
+        *,
+        depth: torch.Tensor,
+        intrinsic: torch.Tensor,
+        semantic2d: torch.Tensor | None = None,
+        occupancy2d: torch.Tensor | None = None,
+        instance2d: torch.Tensor | None = None,
+        instance_class: torch.Tensor | None = None,
+        room_mask: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Lift one batch.
+
+        Args:
+            depth: (B, 1, h, w) or (B, h, w) float32 predicted depth, metres (detached here).
+            intrinsic: (B, 3, 3) or (3, 3) float K at the lifting resolution (h, w).
+            semantic2d: (B, C, h, w) float logits; required by occupancy/surface modes.
+            occupancy2d: (B, M, h, w) float multi-plane occupancy logits; occupancy mode.
+            instance2d: (B, h, w) int64 2D instance ids (0 = none); instance mode.
+            instance_class: (B, N + 1) int64 category of id i at index i; needed by
+                ``assignment="category"``.
+            room_mask: optional (B, h, w) bool; pixels outside it lift nothing (Matterport).
+            generator: random source of ``assignment="random"``.
+
+        Returns:
+            Dict per the design contract: ``semantic`` (B, C, G, G, G), ``occupancy``
+            (B, 1, G, G, G), ``depth_code`` (B, 2, G, G, G) sign and |z - d| in metres,
+            ``instance`` (B, K + 1, G, G, G) one-hot and ``instance_channel`` (B, N + 1) int64
+            channel of each instance id (0 = dropped or absent), ``mask`` (B, G, G, G) bool.
+        """
+        depth = _check_depth(depth)
+        b, h, w = depth.shape
+        intrinsic = _check_intrinsic(intrinsic, b)
+        maps = self._pixel_maps(b, h, w, semantic2d, occupancy2d, instance2d, instance_class,
+                                generator)
+        flat_depth = depth.detach().reshape(b, h * w).float()
+        lifted = self._select(flat_depth, intrinsic, h, w, maps.get("semantic_index"), room_mask)
+        return self._scatter(flat_depth, lifted, maps, b)
+
+    def _pixel_maps(self, b, h, w, semantic2d, occupancy2d, instance2d, instance_class,
+                    generator) -> dict[str, torch.Tensor]:
+        """Per-pixel sources, flattened to (B, ..., h * w)."""
+        maps: dict[str, torch.Tensor] = {}
+        need_semantic = self.mode != "instance"
+        if semantic2d is not None or need_semantic:
+            _check_map("semantic2d", semantic2d, b, h, w)
+            maps["semantic"] = semantic2d.softmax(1).reshape(b, -1, h * w)
+            maps["semantic_index"] = semantic2d.detach().argmax(1)
+        if self.mode == "occupancy":
+            _check_map("occupancy2d", occupancy2d, b, h, w, self.grid_kwargs["num_planes"])
+            maps["occupancy"] = occupancy2d.sigmoid().reshape(b, -1)
+        if self.mode == "instance":
+            if instance2d is None or instance2d.shape != (b, h, w):
+                shape = None if instance2d is None else tuple(instance2d.shape)
+                raise ValueError(f"instance2d must be ({b}, {h}, {w}) int64, got {shape}")
+            channel = assign_instance_channels(
+                instance2d, instance_class, num_channels=self.num_channels,
+                assignment=self.assignment, generator=generator)
+            maps["instance_channel"] = channel
+            maps["channel"] = channel.gather(1, instance2d.reshape(b, h * w))
+        return maps
+
+    def _select(self, flat_depth, intrinsic, h, w, semantic_index, room_mask) -> dict:
+        """(frame, voxel, pixel, plane, depth) of every lifted voxel, all (S,) tensors."""
+        b = flat_depth.shape[0]
+        bound = None
+        if self.mode == "occupancy":
+            plane_d = self._plane(flat_depth)
+            if self.far_bound == "room":
+                room = room_layout_depth(flat_depth.view(b, h, w).clamp(max=self._plane_depth),
+                                         semantic_index, layout_classes=self.layout_classes)
+                bound = self._plane(room.reshape(b, h * w)) + self.back_margin
+        if room_mask is not None and room_mask.shape != (b, h, w):
+            raise ValueError(f"room_mask has shape {tuple(room_mask.shape)}, expected "
+                             f"({b}, {h}, {w})")
+        keys = [tuple(round(float(v), 4) for v in k[[0, 1, 0, 1], [0, 1, 2, 2]]) for k in intrinsic]
+        parts = []
+        for key in dict.fromkeys(keys):
+            frames = torch.tensor([i for i, k in enumerate(keys) if k == key],
+                                  device=flat_depth.device)
+            proj = self._projection(intrinsic[frames[0]], w, h, flat_depth.device)[1]
+            if self.mode == "occupancy":
+                inside = proj.plane > plane_d[frames][:, proj.pixel] - self.front_margin
+                if bound is not None:
+                    inside &= proj.plane < bound[frames][:, proj.pixel]
+            else:
+                band = self.surface_band * self.grid_kwargs["voxel_size"]
+                inside = (proj.depth - flat_depth[frames][:, proj.pixel]).abs() <= band
+            if room_mask is not None:
+                inside &= room_mask.reshape(b, h * w)[frames][:, proj.pixel]
+            local, n = inside.nonzero(as_tuple=True)
+            parts.append((frames[local], proj.voxel[n], proj.pixel[n], proj.plane[n],
+                          proj.depth[n]))
+        names = ("frame", "voxel", "pixel", "plane", "depth")
+        return {name: torch.cat([p[i] for p in parts]) for i, name in enumerate(names)}
+
+    @property
+    def _plane_depth(self) -> float:
+        return self.grid_kwargs["plane_depth"]
+
+    def _plane(self, depth: torch.Tensor) -> torch.Tensor:
+        m = self.grid_kwargs["num_planes"]
+        return torch.floor(depth * (m / self._plane_depth)).long().clamp_(0, m - 1)
+
+    def _scatter(self, flat_depth, lifted, maps, b) -> dict[str, torch.Tensor]:
+        g3 = self.grid_kwargs["grid_size"] ** 3
+        shape = (self.grid_kwargs["grid_size"],) * 3
+        frame, voxel, pixel = lifted["frame"], lifted["voxel"], lifted["pixel"]
+        device = flat_depth.device
+        out: dict[str, torch.Tensor] = {}
+        if "semantic" in maps:
+            src = maps["semantic"]
+            sem = torch.zeros(b, src.shape[1], g3, device=device, dtype=src.dtype)
+            # Channel-first views let one index_put write all C channels of every voxel.
+            sem.permute(1, 0, 2)[:, frame, voxel] = src.permute(1, 0, 2)[:, frame, pixel]
+            out["semantic"] = sem.view(b, -1, *shape)
+        if "occupancy" in maps:
+            occ = maps["occupancy"]
+            volume = torch.zeros(b, g3, device=device, dtype=occ.dtype)
+            hw = flat_depth.shape[1]
+            volume[frame, voxel] = occ[frame, lifted["plane"] * hw + pixel]
+            out["occupancy"] = volume.view(b, 1, *shape)
+        if self.plane_depth_code:
+            step = self._plane_depth / self.grid_kwargs["num_planes"]
+            offset = (lifted["plane"] - self._plane(flat_depth[frame, pixel])).float() * step
+        else:
+            offset = lifted["depth"] - flat_depth[frame, pixel]
+        code = torch.zeros(b, 2, g3, device=device)
+        code[frame, 0, voxel] = offset.sign()
+        code[frame, 1, voxel] = offset.abs()
+        out["depth_code"] = code.view(b, 2, *shape)
+        if "channel" in maps:
+            k1 = self.num_channels + 1
+            instance = torch.zeros(b, k1, g3, device=device)
+            instance[frame, maps["channel"][frame, pixel], voxel] = 1.0
+            out["instance"] = instance.view(b, k1, *shape)
+            out["instance_channel"] = maps["instance_channel"]
+        mask = torch.zeros(b, g3, dtype=torch.bool, device=device)
+        mask[frame, voxel] = True
+        out["mask"] = mask.view(b, *shape)
+        return out
+
+
+def _check_depth(depth: torch.Tensor) -> torch.Tensor:
+    if depth.dim() == 4 and depth.shape[1] == 1:
+        depth = depth[:, 0]
+    if depth.dim() != 3 or not depth.is_floating_point():
+        raise ValueError(f"depth must be a float (B, 1, h, w) or (B, h, w) tensor, got "
+                         f"{tuple(depth.shape)} {depth.dtype}")
+    if not torch.isfinite(depth).all():
+        raise ValueError("depth contains NaN or inf")
+    return depth
+
+
+def _check_intrinsic(intrinsic: torch.Tensor, batch: int) -> torch.Tensor:
+    if intrinsic.shape == (3, 3):
+        intrinsic = intrinsic.expand(batch, 3, 3)
+    if intrinsic.shape != (batch, 3, 3):
+        raise ValueError(f"intrinsic must be (3, 3) or ({batch}, 3, 3), got "
+                         f"{tuple(intrinsic.shape)}")
+    return intrinsic.detach().cpu().double()
+
+
+def _check_map(name: str, value: torch.Tensor | None, b: int, h: int, w: int,
+               channels: int | None = None) -> None:
+    if value is None:
+        raise ValueError(f"{name} is required by this lifting mode")
+    if value.dim() != 4 or value.shape[0] != b or value.shape[2:] != (h, w) or (
+            channels is not None and value.shape[1] != channels):
+        expected = f"({b}, {channels if channels is not None else 'C'}, {h}, {w})"
+        raise ValueError(f"{name} has shape {tuple(value.shape)}, expected {expected}")
