@@ -1,0 +1,208 @@
+"""One training sample (the dict of ``docs/design.md``) from a raw frame and its frustum grid."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from buol.classes import FRONT3D, NUM_LOGITS, ClassTable
+from buol.data.targets2d import (
+    RULES,
+    area_scale,
+    filter_instances,
+    instance_centers,
+    is_in,
+    multiplane_occupancy,
+    panoptic_targets_2d,
+    renumber,
+    resize_nearest,
+)
+from buol.data.targets3d import instance_band, instance_categories, instance_targets_3d
+from buol.geometry import FrustumGrid
+
+if TYPE_CHECKING:
+    from buol.data.readers import RawFrame
+
+REFERENCE_GRID = 256  # grid size the reference's voxel lengths (3D center sigma) refer to
+
+
+@dataclass(frozen=True)
+class TargetOptions:
+    """How targets are built; pixel values refer to 320 x 240, voxel values to 256^3.
+
+    Attributes:
+        instance_rule: GT instance filter, ``"buol"`` (every visible thing) or ``"dahnert"``
+            (> ``min_pixels`` pixels, at most ``max_instances``); see ``filter_instances``.
+        min_pixels: Dahnert's size limit, pixels at 320 x 240 (scaled by area).
+        max_instances: Dahnert's count limit.
+        downsample: image size / lifting size (h = H / downsample).
+        center_sigma: 2D center Gaussian sigma, pixels at 320 x 240 (scaled by length).
+        small_instance_area: thing segments smaller than this (pixels at 320 x 240, scaled by
+            area) get ``small_instance_weight`` in the semantic CE (reference: 3 on 3D-Front,
+            1 = off on Matterport).
+        small_instance_weight: that weight.
+        void_center_weight: center loss weight also on class-0 segment pixels (3D-Front yes,
+            Matterport no).
+        occupancy_margin: multi-plane loss mask depth beyond the deepest GT plane, metres.
+        center3d_sigma: 3D center Gaussian sigma, voxels at 256^3 (scaled by grid size).
+        band_radius: how far (voxels) instance labels spread from the labelled surface into the
+            occupied band; None = truncation + 1.
+        instance_slots: length K_max of ``instance_class`` (ids 1 .. K_max - 1).
+        class_table: categories of the dataset; 2D labels outside it become 0.
+    """
+
+    instance_rule: str = "buol"
+    min_pixels: float = 200.0
+    max_instances: int = 15
+    downsample: int = 2
+    center_sigma: float = 8.0
+    small_instance_area: float = 4096.0
+    small_instance_weight: float = 3.0
+    void_center_weight: bool = True
+    occupancy_margin: float = 0.6
+    center3d_sigma: float = 8.0
+    band_radius: float | None = None
+    instance_slots: int = 32
+    class_table: ClassTable = FRONT3D
+
+    def __post_init__(self) -> None:
+        if self.instance_rule not in RULES:
+            raise ValueError(f"instance_rule must be one of {RULES}, got {self.instance_rule!r}")
+        if self.downsample < 1 or self.instance_slots < 2:
+            raise ValueError("downsample must be >= 1 and instance_slots >= 2")
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+def _tensor(array: np.ndarray) -> torch.Tensor:
+    """Zero-copy view of a writeable array, else a copy (torch needs writeable memory)."""
+    return torch.from_numpy(array) if array.flags.writeable else torch.tensor(array)
+
+
+def _check(frame: RawFrame, grid: FrustumGrid, downsample: int) -> tuple[int, int]:
+    """Shape / camera consistency of a frame with the grid; returns the lifting size (h, w)."""
+    height, width = frame.rgb.shape[:2]
+    expect = {"rgb": (height, width, 3), "depth": (height, width),
+              "semantic2d": (height, width), "instance2d": (height, width)}
+    expect |= {k: grid.shape for k in ("geometry", "semantic3d", "instance3d", "weighting")}
+    if frame.frustum_mask is not None:
+        expect["frustum_mask"] = grid.shape
+    for key, shape in expect.items():
+        got = tuple(getattr(frame, key).shape)
+        if got != shape:
+            raise ValueError(f"frame {frame.frame}: {key} has shape {got}, expected {shape}")
+    if height % downsample or width % downsample:
+        raise ValueError(
+            f"frame {frame.frame}: image {width}x{height} not divisible by downsample={downsample}"
+        )
+    h, w = height // downsample, width // downsample
+    camera = frame.intrinsics.rescale(w, h)
+    if (grid.intrinsics.width, grid.intrinsics.height) != (w, h) or not np.allclose(
+        camera.matrix(), grid.intrinsics.matrix(), rtol=1e-6, atol=1e-6
+    ):
+        raise ValueError(
+            f"frame {frame.frame}: grid intrinsics {grid.intrinsics} differ from the frame's "
+            f"camera at the lifting size {w}x{h}: {camera}"
+        )
+    for key in ("semantic2d", "semantic3d"):
+        labels = getattr(frame, key)
+        if labels.size and (labels.min() < 0 or labels.max() >= NUM_LOGITS):
+            raise ValueError(
+                f"frame {frame.frame}: {key} has categories outside 0..{NUM_LOGITS - 1}"
+            )
+    return h, w
+
+
+def build_sample(
+    frame: RawFrame,
+    grid: FrustumGrid,
+    *,
+    dataset_mask: np.ndarray | torch.Tensor | None = None,
+    **options,
+) -> dict[str, torch.Tensor | str]:
+    """All training targets of one frame (keys, shapes and dtypes of ``docs/design.md``).
+
+    Args:
+        frame: the raw frame (``buol.data.readers.RawFrame``).
+        grid: frustum grid with intrinsics at the lifting size (image / ``downsample``) and the
+            frame's grid size.
+        dataset_mask: (G, G, G) bool dataset-wide frustum mask, used when the frame has none.
+        **options: fields of ``TargetOptions``.
+
+    Returns:
+        The sample dict; ``frustum_mask`` = (frame or dataset mask) AND the grid's projection.
+    """
+    opts = TargetOptions(**options)
+    h, w = _check(frame, grid, opts.downsample)
+    table, things = opts.class_table, opts.class_table.things
+    kept = filter_instances(
+        frame.semantic2d, frame.instance2d, rule=opts.instance_rule,
+        min_pixels=opts.min_pixels, max_instances=opts.max_instances, things=things,
+    )
+    raw2d = resize_nearest(_tensor(frame.instance2d), h, w)
+    kept = kept.subset(np.isin(kept.ids, raw2d.unique().numpy()))  # vanished when resized
+    count = len(kept.ids)
+    if count >= opts.instance_slots:
+        raise ValueError(
+            f"frame {frame.frame}: {count} GT instances exceed instance_slots="
+            f"{opts.instance_slots} (ids 1..{opts.instance_slots - 1}); raise instance_slots"
+        )
+    semantic = resize_nearest(_tensor(frame.semantic2d), h, w)
+    semantic = torch.where(is_in(semantic, table.categories), semantic, 0)
+    instance2d = renumber(kept.ids, raw2d)
+    centers = instance_centers(instance2d, count)
+    scale = area_scale(h, w)
+    sample = {
+        "image": _tensor(frame.rgb).permute(2, 0, 1).float() / 255.0,
+        "intrinsic": torch.from_numpy(grid.intrinsics.matrix()).float(),
+        "depth": resize_nearest(_tensor(frame.depth).float(), h, w),
+        "semantic2d": semantic,
+        "instance2d": instance2d,
+    }
+    sample |= panoptic_targets_2d(
+        semantic, instance2d, raw2d, centers,
+        sigma=opts.center_sigma * scale**0.5, small_area=opts.small_instance_area * scale,
+        small_weight=opts.small_instance_weight, void_center_weight=opts.void_center_weight,
+        things=things,
+    )
+    sample |= _targets_3d(frame, grid, kept, centers, sample["depth"], dataset_mask, opts)
+    sample["frame"] = frame.frame
+    return sample
+
+
+def _targets_3d(frame, grid, kept, centers, depth, dataset_mask, opts) -> dict:
+    df = _tensor(frame.geometry).float()
+    occupied = df < grid.truncation
+    semantic3d = _tensor(frame.semantic3d).long()
+    numbered = renumber(kept.ids, _tensor(frame.instance3d).long())
+    categories = instance_categories(semantic3d, numbered, torch.from_numpy(kept.classes2d))
+    instance3d = numbered * is_in(semantic3d, opts.class_table.things)
+    radius = grid.truncation + 1 if opts.band_radius is None else opts.band_radius
+    members = instance_band(instance3d, semantic3d > 0, occupied, radius=radius)
+    sigma3d = opts.center3d_sigma * grid.grid_size / REFERENCE_GRID
+    mask = frame.frustum_mask if frame.frustum_mask is not None else dataset_mask
+    frustum = grid.frustum_mask()
+    if mask is not None:
+        frustum = frustum & torch.as_tensor(mask, dtype=torch.bool)
+    occupancy2d, occupancy2d_weight = multiplane_occupancy(
+        occupied, frustum, depth, grid, margin=opts.occupancy_margin
+    )
+    instance_class = torch.zeros(opts.instance_slots, dtype=torch.int64)
+    instance_class[1 : len(categories) + 1] = categories
+    return {
+        "occupancy2d": occupancy2d,
+        "occupancy2d_weight": occupancy2d_weight,
+        "geometry": df.clamp(0.0, grid.truncation),
+        "occupancy3d": occupied,
+        "semantic3d": semantic3d,
+        "instance3d": instance3d,
+        "weighting3d": _tensor(frame.weighting).float(),
+        **instance_targets_3d(members, centers, grid, sigma=sigma3d),
+        "instance_class": instance_class,
+        "frustum_mask": frustum,
+    }
