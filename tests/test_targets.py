@@ -73,11 +73,13 @@ def squares(ids_classes_sizes, shape=(240, 320)):
 
 
 def test_dahnert_size_limit_is_strict_and_scales_with_area():
-    # 14x14 = 196 <= 200 dropped; 15x15 = 225 > 200 kept; majority-wall id 9 dropped.
+    # 14x14 = 196 and 8x25 = 200 <= 200 dropped; 8x26 = 208 > 200 kept; majority-wall 9 dropped.
     sem, inst = squares([(4, 3, 14), (6, 5, 15)])
     sem[0:20, 100:120], inst[0:20, 100:120] = 10, 9
+    sem[50:58, 0:25], inst[50:58, 0:25] = 2, 11
+    sem[60:68, 0:26], inst[60:68, 0:26] = 2, 12
     kept = filter_instances(sem, inst, rule="dahnert")
-    assert kept.ids.tolist() == [6] and kept.classes2d.tolist() == [5]
+    assert kept.ids.tolist() == [6, 12] and kept.classes2d.tolist() == [5, 2]
     # At 160 x 120 the limit is 50 px: 7x7 = 49 dropped, 8x8 = 64 kept.
     sem, inst = squares([(4, 3, 7), (6, 5, 8)], shape=(120, 160))
     assert filter_instances(sem, inst, rule="dahnert").ids.tolist() == [6]
@@ -292,3 +294,33 @@ def test_bad_input_names_the_key_and_frame():
         build_sample(frame, grid, instance_slots=2)
     with pytest.raises(TypeError, match="unexpected keyword"):
         build_sample(box_scene(), grid, sigma=3)
+
+
+# ------------------------------------------------------------------ real 3D-Front frame
+def test_reference_front3d_frame(reference_data, tmp_path):
+    from buol.data.readers import read_frame
+    from buol.geometry import paper_grid
+
+    (tmp_path / "scene").symlink_to(reference_data / "front3d-sample")
+    frame = read_frame(tmp_path, "scene/0007", "front3d")
+    kept = filter_instances(frame.semantic2d, frame.instance2d, rule="dahnert")
+    assert kept.ids.tolist() == [18, 23, 24]  # table 26 has 136 px <= 200
+    grid = paper_grid(frame.intrinsics.rescale(160, 120))
+    mask = np.load(reference_data / "frustum_mask.npz")["mask"]
+    s = build_sample(frame, grid, dataset_mask=mask, instance_rule="buol")
+    assert s["instance_class"][:6].tolist() == [0, 9, 4, 5, 5, 0]  # 18, 23, 24, 26 ascending
+    for new, raw in enumerate([18, 23, 24, 26], start=1):
+        assert torch.equal(s["instance3d"] == new, torch.from_numpy(frame.instance3d == raw))
+    # Surface voxels land on the GT depth: the depth plane of most valid pixels is occupied.
+    depth = s["depth"]
+    plane = grid.plane_index(depth)
+    rows, cols = torch.nonzero(depth > 0, as_tuple=True)
+    assert s["occupancy2d"][plane[rows, cols], rows, cols].float().mean() > 0.95
+    # 3D offsets of voxels seen at a pixel of their own instance equal that pixel's 2D offset.
+    proj = grid.projection
+    inst = s["instance3d"].view(-1)[proj.voxel]
+    seen = (inst > 0) & (s["instance2d"].view(-1)[proj.pixel] == inst)
+    assert seen.sum() > 1000
+    off3 = s["offset3d"].view(3, -1)[:2, proj.voxel[seen]]
+    off2 = s["offset2d"].view(2, -1)[:, proj.pixel[seen]]
+    torch.testing.assert_close(off3, off2)
