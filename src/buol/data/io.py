@@ -20,6 +20,8 @@ import numpy as np
 import OpenEXR
 from PIL import Image, UnidentifiedImageError
 
+from buol.geometry import Intrinsics
+
 Shape = Sequence[int | None]  # None matches any size along that axis
 
 
@@ -190,9 +192,25 @@ def read_npy(
     return check_array(path, array, name="array", shape=shape, dtypes=dtypes)
 
 
+def checked_intrinsics(
+    path: str | os.PathLike, matrix: np.ndarray, width: int, height: int
+) -> Intrinsics:
+    """``Intrinsics`` from a (3, 3) / (4, 4) matrix read from ``path``, valid at ``width`` x
+    ``height``; rejects non-positive focal lengths and a principal point outside the image."""
+    try:
+        k = Intrinsics.from_matrix(matrix, width, height)
+    except ValueError as err:
+        raise DataError(path, f"invalid intrinsic ({err})") from err
+    if not (0 <= k.cx < width and 0 <= k.cy < height):
+        raise DataError(
+            path, f"principal point ({k.cx}, {k.cy}) outside the {width}x{height} image"
+        )
+    return k
+
+
 # ----------------------------------------------------------------------------------- writers
 @contextmanager
-def _atomic(path: str | os.PathLike) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to ``path`` (same suffix); rename it over ``path`` on success."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -211,7 +229,7 @@ def write_exr_depth(path: str | os.PathLike, depth: np.ndarray) -> None:
     depth = np.ascontiguousarray(depth, dtype=np.float32)
     check_array(path, depth, name="depth", shape=(None, None))
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    with _atomic(path) as tmp, OpenEXR.File(header, {"Z": depth}) as exr:
+    with atomic_path(path) as tmp, OpenEXR.File(header, {"Z": depth}) as exr:
         exr.write(str(tmp))
 
 
@@ -219,15 +237,21 @@ def write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> None:
     """Write arrays into a compressed ``.npz`` archive under their keyword names."""
     if not arrays:
         raise ValueError(f"{path}: write_npz needs at least one array")
-    with _atomic(path) as tmp, open(tmp, "wb") as handle:
+    with atomic_path(path) as tmp, open(tmp, "wb") as handle:
         np.savez_compressed(handle, **arrays)
+
+
+def write_npy(path: str | os.PathLike, array: np.ndarray) -> None:
+    """Write one array as ``.npy``."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as handle:
+        np.save(handle, np.asarray(array), allow_pickle=False)
 
 
 def write_rgb(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """Write an (H, W, 3) uint8 image; the format follows the suffix (``.png``, ``.jpg``)."""
     check_array(path, np.asarray(rgb), name="image", shape=(None, None, 3), dtypes=[np.uint8])
-    with _atomic(path) as tmp:
-        Image.fromarray(np.asarray(rgb)).save(tmp)
+    with atomic_path(path) as tmp:
+        Image.fromarray(np.asarray(rgb)).save(tmp, quality=95)  # quality only affects JPEG
 
 
 def write_png_depth(path: str | os.PathLike, depth: np.ndarray, scale: float = 4000.0) -> None:
@@ -237,5 +261,5 @@ def write_png_depth(path: str | os.PathLike, depth: np.ndarray, scale: float = 4
     raw = np.rint(depth * scale)
     if raw.max(initial=0) > 65535:
         raise DataError(path, f"depth {depth.max()} m exceeds the 16-bit range at scale {scale}")
-    with _atomic(path) as tmp:
+    with atomic_path(path) as tmp:
         Image.fromarray(raw.astype(np.uint16)).save(tmp)
