@@ -10,7 +10,8 @@ import torch
 
 from buol.geometry import FRONT3D_INTRINSICS, FrustumGrid, Intrinsics
 from buol.models.instance_channels import assign_instance_channels, instance_channel_targets
-from buol.models.lifting import Lifting, room_layout_depth
+from buol.models.lifting import Lifting
+from buol.models.room_layout import room_layout_depth
 
 G, VOXEL, M, H, W, C = 24, 0.32, 20, 12, 16, 13
 GRID_KW = dict(grid_size=G, voxel_size=VOXEL, num_planes=M)
