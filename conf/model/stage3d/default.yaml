@@ -1,28 +1,31 @@
 # The 3D stage: lifting + 3D model trained with the 2D model frozen; evaluated with PRQ.
 _target_: buol.lit.Stage3D
-grid_size: ${data.grid_size}
-voxel_size: ${data.voxel_size}
-num_planes: ${data.num_planes}
+dataset: ${data.dataset}
 lifting:
-  _target_: buol.models.Lifting
+  _target_: buol.models.lifting.Lifting
   mode: occupancy
   assignment: semantic
+  grid_size: ${data.grid_size}
+  voxel_size: ${data.voxel_size}
+  num_planes: ${data.num_planes}
 model:
-  _target_: buol.models.Model3D
+  _target_: buol.models.model3d.Model3D
   fusion: hadamard
+  region_kernel: 5
 loss:
-  _target_: buol.models.Loss3D
+  _target_: buol.models.losses3d.Loss3D
+  mask_kernel: ${..model.region_kernel}
 grouping: centers2d
+grouping_options:
+  surface_threshold: 1.5
+  fill_radius: 3
 metric:
   _target_: buol.metrics.PanopticReconstructionQuality
+  _partial_: true
   protocol: dahnert
   dataset: ${data.dataset}
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true
   lr: 5.0e-4
-scheduler:
-  _target_: torch.optim.lr_scheduler.MultiStepLR
-  _partial_: true
-  milestones: [1000000]
-  gamma: 0.1
+scheduler: null

@@ -1,0 +1,231 @@
+"""The 3D stage: lifting + 3D model trained on a frozen 2D model, evaluated with PRQ."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Literal
+
+import lightning as L
+import torch
+from torch import Tensor, nn
+
+from buol.classes import class_table as get_class_table
+from buol.lit.common import build_optimizers, total_loss
+from buol.lit.frozen2d import build_frozen, load_model2d
+from buol.lit.stage2d import STAGE_KEY
+from buol.lit.visual import front_view, log_category_chart, log_samples
+from buol.models.grouping2d import panoptic2d
+from buol.models.grouping3d import scaled_min_segment_voxels
+from buol.models.grouping3d_merge import panoptic_from_outputs
+from buol.models.instance_channels import instance_channel_targets
+
+Grouping = Literal["centers2d", "centers3d", "channels"]
+
+
+class Stage3D(L.LightningModule):
+    """LightningModule of the 3D stage.
+
+    Args:
+        lifting: ``buol.models.Lifting`` (mode and assignment define the variant).
+        model: ``buol.models.Model3D``.
+        loss: ``buol.models.Loss3D``.
+        metric: partial ``PanopticReconstructionQuality``; one instance per evaluation stage.
+        optimizer, scheduler: partial factories.
+        model2d_checkpoint: Stage2D checkpoint of the frozen 2D model (None when restoring a
+            Stage3D checkpoint, which carries the 2D weights and config itself).
+        expected_model2d: the 2D config of this run, checked against the checkpoint's.
+        grouping: ``"centers2d"`` (BU, BUOL), ``"centers3d"`` (BU-3D), ``"channels"`` (TD-PD).
+        grouping_options: keyword arguments of ``buol.models.grouping3d.panoptic3d``.
+        dataset: class table name (``"front3d"`` or ``"matterport"``).
+        num_samples: sample predictions logged to wandb per evaluation.
+        model2d_config: filled in automatically; stored so the checkpoint is self-contained.
+    """
+
+    def __init__(
+        self,
+        lifting: nn.Module,
+        model: nn.Module,
+        loss: nn.Module,
+        metric: Callable[[], Any],
+        optimizer: Callable[..., torch.optim.Optimizer],
+        scheduler: Callable[..., Any] | None = None,
+        model2d_checkpoint: str | None = None,
+        expected_model2d: dict | None = None,
+        grouping: Grouping = "centers2d",
+        grouping_options: dict | None = None,
+        dataset: str = "front3d",
+        num_samples: int = 4,
+        model2d_config: dict | None = None,
+        **_: Any,
+    ) -> None:
+        super().__init__()
+        if grouping not in ("centers2d", "centers3d", "channels"):
+            raise ValueError(f"grouping must be centers2d, centers3d or channels, got {grouping!r}")
+        if model2d_checkpoint is not None:
+            self.model2d, model2d_config = load_model2d(model2d_checkpoint, expected_model2d)
+        elif model2d_config is not None:  # restored from a Stage3D checkpoint: weights follow
+            self.model2d = build_frozen(model2d_config, None, source="Stage3D checkpoint")
+        else:
+            raise ValueError("Stage3D needs model2d_checkpoint (a Stage2D checkpoint)")
+        self.save_hyperparameters(
+            {"model2d_config": model2d_config, "grouping": grouping, "dataset": dataset,
+             "grouping_options": grouping_options or {}}
+        )
+        self.lifting, self.model, self.loss = lifting, model, loss
+        self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
+        self.grouping, self.grouping_options = grouping, dict(grouping_options or {})
+        self.classes = get_class_table(dataset)
+        self.val_prq, self.test_prq = metric(), metric()
+        self.num_samples = num_samples
+        self._samples: list = []
+
+    # ------------------------------------------------------------------ forward
+    def train(self, mode: bool = True) -> Stage3D:
+        super().train(mode)
+        self.model2d.eval()  # frozen: BatchNorm statistics must not move
+        return self
+
+    @property
+    def needs_panoptic2d(self) -> bool:
+        return self.grouping in ("centers2d", "channels")
+
+    def _panoptic2d(self, out2d: dict[str, Tensor]) -> list:
+        return [
+            panoptic2d(
+                out2d["semantic2d"][b], out2d["center2d"][b], out2d["offset2d"][b],
+                thing_ids=self.classes.things,
+            )
+            for b in range(out2d["semantic2d"].shape[0])
+        ]
+
+    def _instance_inputs(self, pan2d: list) -> tuple[Tensor, Tensor]:
+        instance2d = torch.stack([p.instance for p in pan2d])
+        size = int(instance2d.max()) + 1 if instance2d.numel() else 1
+        classes = torch.zeros(len(pan2d), size, dtype=torch.int64, device=instance2d.device)
+        for b, p in enumerate(pan2d):
+            classes[b, 1 : len(p.classes) + 1] = p.classes
+        return instance2d, classes
+
+    def model_step(self, batch: dict) -> tuple[dict[str, Tensor], dict[str, Any]]:
+        with torch.no_grad():
+            out2d = self.model2d(batch["image"])
+        pan2d = self._panoptic2d(out2d) if self.needs_panoptic2d else None
+        extra = {}
+        if self.lifting.mode == "instance":
+            extra["instance2d"], extra["instance_class"] = self._instance_inputs(pan2d)
+        lifted = self.lifting(
+            depth=out2d["depth"], intrinsic=batch["intrinsic"], semantic2d=out2d["semantic2d"],
+            occupancy2d=out2d.get("occupancy2d"), **extra,
+        )
+        out3d = self.model(lifted)
+        targets = batch
+        if self.lifting.mode == "instance":
+            targets = dict(batch)
+            targets["instance_target"] = instance_channel_targets(
+                batch["instance3d"], batch["instance2d"], extra["instance2d"],
+                lifted["instance_channel"],
+            )
+        losses = self.loss(out3d, targets, lifted["mask"])
+        return losses, {"out2d": out2d, "pan2d": pan2d, "lifted": lifted, "out3d": out3d}
+
+    def training_step(self, batch: dict, batch_idx: int) -> Tensor:
+        losses, _ = self.model_step(batch)
+        loss = total_loss(losses)
+        bs = batch["image"].shape[0]
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=bs)
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
+        return loss
+
+    # ------------------------------------------------------------------ evaluation
+    def predict_panoptic(self, batch: dict, outputs: dict) -> list[dict[str, Tensor]]:
+        """Per frame: ``semantic`` / ``instance`` (G, G, G) int64 and ``geometry`` float32."""
+        out3d, pan2d = outputs["out3d"], outputs["pan2d"]
+        h, w = outputs["out2d"]["depth"].shape[-2:]
+        options = dict(self.grouping_options)
+        options.setdefault(
+            "min_segment_voxels", scaled_min_segment_voxels(self.lifting.grid_kwargs["voxel_size"])
+        )
+        frames = []
+        for b in range(batch["image"].shape[0]):
+            extra = {}
+            if self.grouping == "centers2d":
+                extra = {
+                    "grid": self.lifting.grid(batch["intrinsic"][b], w, h),
+                    "centers": pan2d[b].centers,
+                    "center_classes": pan2d[b].classes,
+                }
+            frames.append(
+                panoptic_from_outputs(
+                    {k: v[b] for k, v in out3d.items()}, grouping=self.grouping,
+                    things=self.classes.things, **extra, **options,
+                )
+            )
+        return frames
+
+    def _eval_step(self, batch: dict, metric) -> None:
+        losses, outputs = self.model_step(batch)
+        frames = self.predict_panoptic(batch, outputs)
+        metric.update(
+            torch.stack([f["semantic"] for f in frames]),
+            torch.stack([f["instance"] for f in frames]),
+            batch["semantic3d"],
+            batch["instance3d"],
+            pred_distance=torch.stack([f["geometry"] for f in frames]),
+            gt_distance=batch["geometry"],
+            frustum_mask=batch["frustum_mask"],
+        )
+        stage = "val" if metric is self.val_prq else "test"
+        self.log(f"{stage}/loss", total_loss(losses), batch_size=batch["image"].shape[0])
+        self._keep_samples(batch, outputs, frames)
+
+    def _keep_samples(self, batch: dict, outputs: dict, frames: list) -> None:
+        for b, frame in enumerate(frames):
+            if len(self._samples) >= self.num_samples:
+                return
+            image = (batch["image"][b].permute(1, 2, 0).clamp(0, 1) * 255).byte().cpu().numpy()
+            self._samples.append(
+                (image, front_view(frame["semantic"]), front_view(batch["semantic3d"][b]),
+                 batch.get("frame", [""] * len(frames))[b])
+            )
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, self.val_prq)
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, self.test_prq)
+
+    def _log_prq(self, metric, prefix: str) -> None:
+        values = {f"{prefix}{k}": v for k, v in metric.compute().items()}
+        self.log_dict({k: float(v) for k, v in values.items()}, sync_dist=False)
+        log_category_chart(self.loggers, values, prefix)
+        panels = [(s[0], s[1], s[2]) for s in self._samples]
+        log_samples(self.loggers, [_side_by_side(*p) for p in panels],
+                    [s[3] for s in self._samples], f"{prefix}samples")
+        self._samples = []
+        metric.reset()
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_prq(self.val_prq, "val/")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_prq(self.test_prq, "test/")
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint[STAGE_KEY] = "3d"
+
+    def configure_optimizers(self) -> dict:
+        params = [p for n, p in self.named_parameters() if not n.startswith("model2d.")]
+        return build_optimizers(
+            params, self.optimizer_factory, self.scheduler_factory,
+            self.trainer.estimated_stepping_batches,
+        )
+
+
+def _side_by_side(image, pred, gt):
+    """Input image resized to the volume's front view next to prediction and GT, (G, 3G, 3)."""
+    import numpy as np
+
+    g = pred.shape[0]
+    rows = (np.arange(g) * image.shape[0] / g).astype(int)
+    cols = (np.arange(g) * image.shape[1] / g).astype(int)
+    return np.concatenate([image[rows][:, cols], pred, gt], axis=1)
