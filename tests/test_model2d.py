@@ -1,0 +1,297 @@
+"""2D model shapes, gradients, local pretrained weights, and Loss2D against naive loops."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torchvision
+
+from buol.models import Loss2D, Model2D
+from buol.models.losses2d import depth_gradients
+
+TINY = {  # a still smaller model than the CPU default, for the gradient tests
+    "semantic_aspp": 16,
+    "semantic_project": (8, 8, 4),
+    "semantic_decoder": 16,
+    "semantic_head": 8,
+    "instance_aspp": 8,
+    "instance_project": (4, 4, 4),
+    "instance_decoder": 8,
+    "instance_head": 4,
+    "depth_decoder": (16, 8, 8, 4, 4),
+    "depth_mff": 2,
+    "depth_head": 4,
+    "depth_mff_project": 4,
+}
+
+
+@pytest.mark.parametrize("image_size", [(160, 120), (64, 48)])
+def test_output_shapes_and_dtypes(image_size: tuple[int, int]) -> None:
+    torch.manual_seed(0)
+    model = Model2D(num_planes=20, image_size=image_size).eval()
+    w, h = image_size
+    with torch.no_grad():
+        out = model(torch.rand(2, 3, h, w))
+    expected = {
+        "semantic2d": 13,
+        "center2d": 1,
+        "offset2d": 2,
+        "depth": 1,
+        "occupancy2d": 20,
+    }
+    assert set(out) == set(expected)
+    for key, channels in expected.items():
+        assert out[key].shape == (2, channels, h // 2, w // 2), key
+        assert out[key].dtype == torch.float32, key
+        assert torch.isfinite(out[key]).all(), key
+
+
+def test_offsets_are_rescaled_to_the_output_resolution() -> None:
+    torch.manual_seed(0)
+    model = Model2D(image_size=(64, 48), **TINY).eval()
+    image = torch.rand(1, 3, 48, 64)
+    with torch.no_grad():
+        out = model(image)
+        raw = model.instance(model.backbone((image - model.mean) / model.std))["offset2d"]
+    assert raw.shape[-2:] == (12, 16)
+    up = torch.nn.functional.interpolate(raw, size=(24, 32), mode="bilinear")
+    torch.testing.assert_close(out["offset2d"], 2 * up)
+
+
+def _random_batch(b: int, h: int, w: int, m: int, classes: int = 13) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    depth = 0.5 + 3 * torch.rand(b, h, w, generator=g)
+    depth[:, :2, :3] = 0  # invalid pixels
+    return {
+        "semantic2d": torch.randint(0, classes, (b, h, w), generator=g),
+        "semantic_weight2d": 1 + 2 * (torch.rand(b, h, w, generator=g) > 0.7).float(),
+        "center2d": torch.rand(b, 1, h, w, generator=g),
+        "center_weight2d": (torch.rand(b, h, w, generator=g) > 0.2).float(),
+        "offset2d": 5 * torch.randn(b, 2, h, w, generator=g),
+        "offset_weight2d": (torch.rand(b, h, w, generator=g) > 0.5).float(),
+        "depth": depth,
+        "occupancy2d": (torch.rand(b, m, h, w, generator=g) > 0.5).float(),
+        "occupancy2d_weight": (torch.rand(b, m, h, w, generator=g) > 0.3).float(),
+    }
+
+
+def test_gradients_reach_every_part() -> None:
+    torch.manual_seed(0)
+    model = Model2D(image_size=(64, 48), num_planes=8, **TINY).train()
+    out = model(torch.rand(2, 3, 48, 64))
+    losses = Loss2D()(out, _random_batch(2, 24, 32, 8))
+    assert set(losses) == {
+        "loss_semantic2d",
+        "loss_center2d",
+        "loss_offset2d",
+        "loss_depth",
+        "loss_gradient",
+        "loss_normal",
+        "loss_occupancy2d",
+    }
+    sum(losses.values()).backward()
+    for name, p in model.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    for part in ("backbone", "semantic", "instance", "depth"):
+        grads = [p.grad.abs().sum() for p in getattr(model, part).parameters()]
+        assert sum(grads) > 0, part
+
+
+def test_pretrained_loads_a_local_state_dict(tmp_path) -> None:
+    torch.manual_seed(3)
+    reference = torchvision.models.resnet18(weights=None)
+    path = tmp_path / "resnet18.pth"
+    torch.save(reference.state_dict(), path)
+    model = Model2D(pretrained=str(path), **TINY)
+    torch.testing.assert_close(model.backbone.stem[0].weight, reference.conv1.weight)
+    torch.testing.assert_close(
+        model.backbone.layer4[1].bn2.running_var, reference.layer4[1].bn2.running_var
+    )
+    fresh = Model2D(**TINY)
+    assert not torch.equal(fresh.backbone.stem[0].weight, reference.conv1.weight)
+
+
+def test_pretrained_errors(tmp_path) -> None:
+    missing = tmp_path / "nope.pth"
+    with pytest.raises(FileNotFoundError, match="nope.pth"):
+        Model2D(pretrained=str(missing), **TINY)
+    wrong = tmp_path / "resnet34.pth"
+    torch.save(torchvision.models.resnet34(weights=None).state_dict(), wrong)
+    with pytest.raises(ValueError, match="resnet34.pth does not match torchvision resnet18"):
+        Model2D(pretrained=str(wrong), **TINY)
+    renamed = tmp_path / "renamed.pth"
+    state = torchvision.models.resnet18(weights=None).state_dict()
+    state["stem.weight"] = state.pop("conv1.weight")
+    torch.save(state, renamed)
+    with pytest.raises(ValueError, match=r"missing \['conv1.weight'\]"):
+        Model2D(pretrained=str(renamed), **TINY)
+    with pytest.raises(ValueError, match="unknown backbone 'vgg16'"):
+        Model2D(backbone="vgg16")
+
+
+def test_bad_images_and_sizes() -> None:
+    model = Model2D(image_size=(64, 48), **TINY)
+    with pytest.raises(ValueError, match=r"expected shape \(B, 3, 48, 64\), got \(1, 3, 48, 60\)"):
+        model(torch.rand(1, 3, 48, 60))
+    with pytest.raises(ValueError, match=r"got \(1, 1, 48, 64\)"):
+        model(torch.rand(1, 1, 48, 64))
+    with pytest.raises(ValueError, match=r"got \(3, 48, 64\)"):
+        model(torch.rand(3, 48, 64))
+    with pytest.raises(ValueError, match="float"):
+        model(torch.zeros(1, 3, 48, 64, dtype=torch.uint8))
+    with pytest.raises(ValueError, match="multiples of 4"):
+        Model2D(image_size=(66, 48))
+
+
+# ------------------------------------------------------------------------------ losses
+
+
+def _perfect_outputs(batch: dict[str, torch.Tensor], classes: int) -> dict[str, torch.Tensor]:
+    onehot = torch.nn.functional.one_hot(batch["semantic2d"], classes).permute(0, 3, 1, 2)
+    return {
+        "semantic2d": 60.0 * onehot.float(),
+        "center2d": batch["center2d"].clone(),
+        "offset2d": batch["offset2d"].clone(),
+        # Invalid pixels (depth 0) may hold anything.
+        "depth": torch.where(batch["depth"] > 0, batch["depth"], 7.0).unsqueeze(1),
+        "occupancy2d": 40.0 * (2 * batch["occupancy2d"] - 1),
+    }
+
+
+def test_losses_vanish_for_perfect_predictions_only() -> None:
+    batch = _random_batch(2, 9, 11, 4, classes=5)
+    loss = Loss2D()
+    perfect = loss(_perfect_outputs(batch, 5), batch)
+    assert len(perfect) == 7
+    for key, value in perfect.items():
+        assert value.abs() < 1e-5, (key, value)
+    wrong = {
+        "semantic2d": lambda x: x.roll(1, dims=1),  # every pixel votes for another class
+        "center2d": lambda x: x + 0.2 * torch.randn_like(x),
+        "offset2d": lambda x: x + torch.randn_like(x),
+        "depth": lambda x: x + 0.3 * torch.randn_like(x),
+        "occupancy2d": lambda x: -x,
+    }
+    for key, spoil in wrong.items():
+        outputs = _perfect_outputs(batch, 5)
+        outputs[key] = spoil(outputs[key])
+        worse = loss(outputs, batch)
+        name = f"loss_{key}"
+        assert worse[name] > 1e-3, name
+        if key == "depth":  # a noisy depth also has wrong gradients and normals
+            assert worse["loss_gradient"] > 1e-3 and worse["loss_normal"] > 1e-3
+
+
+def _sobel_naive(d: list[list[float]], y: int, x: int) -> tuple[float, float]:
+    h, w = len(d), len(d[0])
+
+    def at(yy: int, xx: int) -> float:
+        return d[min(max(yy, 0), h - 1)][min(max(xx, 0), w - 1)]
+
+    dx = sum(k * (at(y + dy, x + 1) - at(y + dy, x - 1)) for dy, k in ((-1, 1), (0, 2), (1, 1)))
+    dy = sum(k * (at(y + 1, x + dx) - at(y - 1, x + dx)) for dx, k in ((-1, 1), (0, 2), (1, 1)))
+    return dx, dy
+
+
+def _naive_losses(out: dict, batch: dict) -> dict[str, float]:
+    b, c, h, w = out["semantic2d"].shape
+    m = out["occupancy2d"].shape[1]
+    sums = {k: [0.0, 0.0] for k in ("sem", "ctr", "off", "dep", "grad", "nrm", "occ")}
+    for i in range(b):
+        pred_d = out["depth"][i, 0].tolist()
+        gt_d = batch["depth"][i].tolist()
+        for y in range(h):
+            for x in range(w):
+                logits = out["semantic2d"][i, :, y, x].tolist()
+                lse = math.log(sum(math.exp(v) for v in logits))
+                sw = float(batch["semantic_weight2d"][i, y, x])
+                sums["sem"][0] += sw * (lse - logits[int(batch["semantic2d"][i, y, x])])
+                sums["sem"][1] += sw
+                cw = float(batch["center_weight2d"][i, y, x])
+                err = float(out["center2d"][i, 0, y, x] - batch["center2d"][i, 0, y, x])
+                sums["ctr"][0] += cw * err**2
+                sums["ctr"][1] += cw
+                ow = float(batch["offset_weight2d"][i, y, x])
+                for ch in range(2):
+                    err = float(out["offset2d"][i, ch, y, x] - batch["offset2d"][i, ch, y, x])
+                    sums["off"][0] += ow * abs(err)
+                sums["off"][1] += ow
+                # The occupancy mask is summed wherever it is set, over the valid-depth count.
+                for z in range(m):
+                    mw = float(batch["occupancy2d_weight"][i, z, y, x])
+                    p = 1 / (1 + math.exp(-float(out["occupancy2d"][i, z, y, x])))
+                    t = float(batch["occupancy2d"][i, z, y, x])
+                    sums["occ"][0] += -mw * (t * math.log(p) + (1 - t) * math.log(1 - p))
+                if gt_d[y][x] <= 0:
+                    continue
+                sums["occ"][1] += 1
+                sums["dep"][0] += math.log(abs(pred_d[y][x] - gt_d[y][x]) + 0.5) + math.log(2)
+                sums["dep"][1] += 1
+                window = [(y + a, x + e) for a in (-1, 0, 1) for e in (-1, 0, 1)]
+                inside = [(yy, xx) for yy, xx in window if 0 <= yy < h and 0 <= xx < w]
+                if any(gt_d[yy][xx] <= 0 for yy, xx in inside):
+                    continue
+                (px, py), (gx, gy) = _sobel_naive(pred_d, y, x), _sobel_naive(gt_d, y, x)
+                sums["grad"][0] += math.log(abs(px - gx) + 0.5) + math.log(abs(py - gy) + 0.5)
+                sums["grad"][0] += 2 * math.log(2)
+                sums["grad"][1] += 1
+                dot = px * gx + py * gy + 1
+                cos = dot / math.sqrt((px * px + py * py + 1) * (gx * gx + gy * gy + 1))
+                sums["nrm"][0] += abs(1 - cos)
+                sums["nrm"][1] += 1
+    return {k: s / d for k, (s, d) in sums.items()}
+
+
+def test_losses_match_a_naive_loop() -> None:
+    torch.manual_seed(5)
+    b, c, h, w, m = 2, 4, 5, 6, 3
+    batch = _random_batch(b, h, w, m, classes=c)
+    out = {
+        "semantic2d": torch.randn(b, c, h, w),
+        "center2d": torch.rand(b, 1, h, w),
+        "offset2d": 5 * torch.randn(b, 2, h, w),
+        "depth": (batch["depth"] + 0.3 * torch.randn(b, h, w)).unsqueeze(1),
+        "occupancy2d": 2 * torch.randn(b, m, h, w),
+    }
+    got = Loss2D()(out, batch)
+    ref = _naive_losses(out, batch)
+    expected = {
+        "loss_semantic2d": 1.0 * ref["sem"],
+        "loss_center2d": 200.0 * ref["ctr"],
+        "loss_offset2d": 0.01 * ref["off"],
+        "loss_depth": 10.0 * ref["dep"],
+        "loss_gradient": 10.0 * ref["grad"],
+        "loss_normal": 10.0 * ref["nrm"],
+        "loss_occupancy2d": 0.1 * ref["occ"],
+    }
+    for key, value in expected.items():
+        assert got[key].item() == pytest.approx(value, rel=1e-4, abs=1e-6), key
+
+
+def test_sobel_of_a_plane_is_its_slope() -> None:
+    ys, xs = torch.meshgrid(torch.arange(6.0), torch.arange(7.0), indexing="ij")
+    dx, dy = depth_gradients((0.5 * xs - 0.25 * ys)[None, None])
+    # Sobel gain 8; the replicated border halves the central difference there.
+    torch.testing.assert_close(dx[0, 0, :, 1:-1], torch.full((6, 5), 4.0))
+    torch.testing.assert_close(dy[0, 0, 1:-1, :], torch.full((4, 7), -2.0))
+
+
+def test_loss_weights_ignore_and_bad_input() -> None:
+    batch = _random_batch(1, 4, 5, 2, classes=3)
+    out = _perfect_outputs(batch, 3)
+    out["semantic2d"] = torch.randn(1, 3, 4, 5)
+    only = Loss2D(center=0, offset=0, depth=0, gradient=0, normal=0, occupancy=0)(out, batch)
+    assert set(only) == {"loss_semantic2d"}
+    ignored = dict(batch, semantic2d=torch.full((1, 4, 5), 255))
+    assert Loss2D()(out, ignored)["loss_semantic2d"] == 0
+    with pytest.raises(KeyError, match="'offset_weight2d'"):
+        Loss2D()(out, {k: v for k, v in batch.items() if k != "offset_weight2d"})
+    with pytest.raises(ValueError, match=r"batch\['depth'\] has shape \(1, 1, 4, 5\)"):
+        Loss2D()(out, dict(batch, depth=batch["depth"][:, None]))
+    bad = dict(out, occupancy2d=torch.zeros(1, 3, 4, 5))
+    with pytest.raises(ValueError, match=r"batch\['occupancy2d'\] has shape \(1, 2, 4, 5\)"):
+        Loss2D()(bad, batch)
+    with pytest.raises(ValueError, match=">= 0"):
+        Loss2D(center=-1.0)
