@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from buol.classes import CEILING, FLOOR, NUM_LOGITS, WALL
 from buol.geometry import FrustumGrid
@@ -209,12 +208,19 @@ def panoptic_targets_2d(
 
 
 def dilate(volume: torch.Tensor, size: int) -> torch.Tensor:
-    """(D, H, W) float max filter with a size^3 cube (zero padding), as three 1D passes."""
-    out = volume[None, None]
-    for kernel in ((size, 1, 1), (1, size, 1), (1, 1, size)):
-        pad = tuple(k // 2 for k in kernel)
-        out = F.max_pool3d(out, kernel, stride=1, padding=pad)
-    return out[0, 0]
+    """(D, H, W) bool dilation with an odd size^3 cube (cells outside the volume are empty).
+
+    Separable: per axis, (size - 1) / 2 one-cell shifts OR-ed in; bool ops beat max_pool3d.
+    """
+    out = volume.clone()
+    for axis in range(3):
+        for _ in range(size // 2):
+            grown = out.clone()
+            n = out.shape[axis]
+            grown.narrow(axis, 1, n - 1).logical_or_(out.narrow(axis, 0, n - 1))
+            grown.narrow(axis, 0, n - 1).logical_or_(out.narrow(axis, 1, n - 1))
+            out = grown
+    return out
 
 
 def is_in(labels: torch.Tensor, values: tuple[int, ...]) -> torch.Tensor:
@@ -253,16 +259,15 @@ def multiplane_occupancy(
     m, (h, w) = grid.num_planes, depth.shape
     proj = grid.projection
     hit = (occupied.reshape(-1) & frustum.reshape(-1))[proj.voxel]
-    cells = torch.zeros(m * h * w, dtype=torch.float32)
-    cells[proj.plane[hit] * (h * w) + proj.pixel[hit]] = 1.0
-    target = dilate(cells.view(m, h, w), 3)
+    cells = torch.zeros(m * h * w, dtype=torch.bool)
+    cells[proj.plane[hit] * (h * w) + proj.pixel[hit]] = True
+    target = dilate(cells.view(m, h, w), 3).float()
 
     valid = depth > 0
     planes = torch.arange(m).view(m, 1, 1)
-    mask = torch.zeros(m, h, w, dtype=torch.float32)
+    mask = torch.zeros(m, h, w, dtype=torch.bool)
     if valid.any():
         surface = grid.plane_index(depth)
         limit = int(surface[valid].max()) + round(margin * m / grid.plane_depth)
-        mask = ((planes > surface) & (planes < limit) & valid).float()
-        mask = dilate(mask, 5)
-    return target, mask
+        mask = dilate((planes > surface) & (planes < limit) & valid, 5)
+    return target, mask.float()
