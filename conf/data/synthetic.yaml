@@ -1,0 +1,27 @@
+# The synthetic benchmark (default): generated under data_dir on first use, 3D-Front layout and
+# classes, small scale (160 x 120 images, 64^3 voxels of 12 cm, 50 planes of 12 cm).
+_target_: buol.data.datamodule.BuolDataModule
+_convert_: all
+root: ${paths.data_dir}/synthetic
+dataset: front3d
+batch_size: 8
+num_workers: 2
+image_size: [160, 120]  # (W, H)
+downsample: 2  # 2D outputs and lifting at 80 x 60
+grid_size: 64
+voxel_size: 0.12
+depth_min: 0.4
+depth_max: 6.0
+num_planes: 50
+plane_depth: 6.0
+truncation: 3.0
+targets:
+  instance_rule: buol  # buol: every visible thing; dahnert: > 200 px (at 320x240), at most 15
+limit_frames: null
+pin_memory: false
+synthetic:
+  frames: {train: 1000, val: 200, test: 200}
+  image_size: ${data.image_size}
+  grid_size: ${data.grid_size}
+  voxel_size: ${data.voxel_size}
+  seed: 0

@@ -1,0 +1,140 @@
+"""``BuolDataModule``: train / val / test loaders of a 3D-Front-layout dataset."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import lightning as L
+from torch.utils.data import DataLoader
+
+from buol.classes import ClassTable, class_table
+from buol.data import front3d
+from buol.data.dataset import FrameDataset
+from buol.data.readers import read_dataset_info
+from buol.data.targets import TargetOptions
+from buol.geometry import FRONT3D_INTRINSICS, FrustumGrid
+
+SPLITS = ("train", "val", "test")
+
+
+class BuolDataModule(L.LightningDataModule):
+    """Loaders of samples (``docs/design.md``); the synthetic benchmark is generated on demand.
+
+    Args:
+        root: dataset root.
+        dataset: ``"front3d"`` (also the synthetic benchmark) or ``"matterport"``.
+        batch_size: samples per batch (all splits).
+        num_workers: loader processes (persistent when > 0).
+        image_size: (W, H) of the input images.
+        downsample: image size / lifting size (the 2D outputs and the frustum grid's camera).
+        grid_size, voxel_size, depth_min, depth_max, num_planes, plane_depth, truncation:
+            ``FrustumGrid`` parameters (voxels, metres).
+        targets: ``TargetOptions`` fields other than ``downsample`` and ``class_table``.
+        synthetic: when set, ``prepare_data`` calls
+            ``buol.data.synthetic.ensure_synthetic(root, **synthetic)`` first.
+        limit_frames: first frames per split for tiny runs: one number for every split or a
+            mapping split -> number; None = all.
+        pin_memory: pin batches (for GPU training).
+    """
+
+    def __init__(
+        self,
+        root: str,
+        dataset: str = "front3d",
+        batch_size: int = 1,
+        num_workers: int = 0,
+        image_size: Sequence[int] = (160, 120),
+        downsample: int = 2,
+        grid_size: int = 64,
+        voxel_size: float = 0.12,
+        depth_min: float = 0.4,
+        depth_max: float = 6.0,
+        num_planes: int = 50,
+        plane_depth: float = 6.0,
+        truncation: float = 3.0,
+        targets: Mapping | None = None,
+        synthetic: Mapping | None = None,
+        limit_frames: int | Mapping[str, int] | None = None,
+        pin_memory: bool = False,
+    ) -> None:
+        super().__init__()
+        if len(image_size) != 2:
+            raise ValueError(f"image_size must be (W, H), got {image_size}")
+        self.root, self.dataset = Path(root), dataset
+        self.batch_size, self.num_workers, self.pin_memory = batch_size, num_workers, pin_memory
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.grid_kwargs = dict(
+            grid_size=grid_size, voxel_size=voxel_size, depth_min=depth_min, depth_max=depth_max,
+            num_planes=num_planes, plane_depth=plane_depth, truncation=truncation,
+        )
+        self.target_options = TargetOptions(
+            **dict(targets or {}), downsample=downsample, class_table=class_table(dataset)
+        )
+        self.synthetic = None if synthetic is None else dict(synthetic)
+        if limit_frames is None or isinstance(limit_frames, int):
+            self.limit_frames = dict.fromkeys(SPLITS, limit_frames)
+        else:
+            unknown = set(limit_frames) - set(SPLITS)
+            if unknown:
+                raise ValueError(f"limit_frames has unknown splits {sorted(unknown)}")
+            self.limit_frames = {s: limit_frames.get(s) for s in SPLITS}
+        self.datasets: dict[str, FrameDataset] = {}
+
+    @property
+    def class_table(self) -> ClassTable:
+        return class_table(self.dataset)
+
+    @property
+    def grid(self) -> FrustumGrid:
+        """The dataset-wide frustum grid (camera at the lifting size).
+
+        3D-Front: the camera of ``intrinsic.txt`` / ``dataset.json`` / the built-in one, so read
+        it after ``prepare_data`` when the data is generated. Matterport cameras differ per
+        frame; this grid then uses the 3D-Front camera and the dataset builds per-frame grids.
+        """
+        width, height = self.image_size
+        camera = FRONT3D_INTRINSICS.rescale(width, height)
+        if self.dataset == "front3d" and self.root.is_dir():
+            info = read_dataset_info(self.root)
+            camera = front3d.dataset_intrinsics(
+                self.root, width, height, info.intrinsic, info.image_size
+            )
+        factor = self.target_options.downsample
+        return FrustumGrid(intrinsics=camera.rescale(width // factor, height // factor),
+                           **self.grid_kwargs)
+
+    def prepare_data(self) -> None:
+        if self.synthetic is not None:
+            from buol.data.synthetic import ensure_synthetic
+
+            ensure_synthetic(self.root, **self.synthetic)
+
+    def setup(self, stage: str | None = None) -> None:
+        wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",),
+                  "predict": ("test",)}.get(stage, SPLITS)
+        for split in wanted:
+            if split not in self.datasets:
+                self.datasets[split] = FrameDataset(
+                    self.root, split, dataset=self.dataset, image_size=self.image_size,
+                    targets=self.target_options, limit_frames=self.limit_frames[split],
+                    **self.grid_kwargs,
+                )
+
+    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+        if split not in self.datasets:
+            self.setup({"train": "fit", "val": "validate"}.get(split, "test"))
+        return DataLoader(
+            self.datasets[split], batch_size=self.batch_size, shuffle=shuffle,
+            num_workers=self.num_workers, persistent_workers=self.num_workers > 0,
+            pin_memory=self.pin_memory,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", shuffle=False)
