@@ -11,7 +11,6 @@ from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from test_targets import G, H, M, W, box_scene, make_grid
 
-import buol.data.synthetic as synthetic
 from buol.data.datamodule import BuolDataModule
 from buol.data.dataset import FrameDataset, FrameLoadError
 from buol.data.readers import write_frame
@@ -121,15 +120,18 @@ def test_voxel_size_must_match_dataset_json(root, tmp_path):
         FrameDataset(tmp_path, "train", **SCALE)
 
 
-def test_prepare_data_generates_synthetic_first(root, monkeypatch):
-    calls = []
-    monkeypatch.setattr(
-        synthetic, "ensure_synthetic", lambda r, **kw: calls.append((r, kw)), raising=False
-    )
-    BuolDataModule(str(root), **SCALE).prepare_data()
-    assert calls == []
-    BuolDataModule(str(root), synthetic={"seed": 3}, **SCALE).prepare_data()
-    assert calls == [(root, {"seed": 3})]
+def test_prepare_data_generates_the_synthetic_benchmark(tmp_path):
+    plain = BuolDataModule(str(tmp_path / "plain"), **SCALE)
+    plain.prepare_data()
+    assert not (tmp_path / "plain").exists()
+    params = dict(train=2, val=1, test=1, image_size=(W, H), grid_size=G, voxel_size=7.68 / G)
+    dm = BuolDataModule(str(tmp_path / "syn"), synthetic=params, batch_size=2, **SCALE)
+    dm.prepare_data()
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["image"].shape == (2, 3, H, W) and len(dm.datasets["val"]) == 1
+    assert (batch["instance_class"][:, 1] > 0).all()  # every generated frame shows a thing
+    assert batch["offset3d_weight"].sum() > 0 and 0 < batch["occupancy2d"].mean() < 1
 
 
 def test_workers_load_batches(root):

@@ -19,9 +19,13 @@ targets:
   instance_rule: buol  # buol: every visible thing; dahnert: > 200 px (at 320x240), at most 15
 limit_frames: null
 pin_memory: false
-synthetic:
-  frames: {train: 1000, val: 200, test: 200}
+synthetic:  # buol.data.synthetic.SyntheticParams; regenerated when dataset.json differs
+  train: 1000
+  val: 200
+  test: 200
+  seed: 0
   image_size: ${data.image_size}
   grid_size: ${data.grid_size}
   voxel_size: ${data.voxel_size}
-  seed: 0
+  depth_min: ${data.depth_min}
+  depth_max: ${data.depth_max}
