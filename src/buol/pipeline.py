@@ -18,6 +18,7 @@ import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import DictConfig, OmegaConf
 
+from buol.lit.frozen2d import model_spec
 from buol.lit.stage2d import STAGE_KEY
 from buol.lit.variants import check_combination
 from buol.report import format_table
@@ -70,7 +71,7 @@ def _loggers(cfg: DictConfig, stage: str) -> list:
     if not cfg.get("logger"):
         return []
     loggers = []
-    for name, conf in cfg.logger.items():
+    for conf in cfg.logger.values():
         extra = {"name": f"{cfg.model.name}-{stage}"} if "Wandb" in conf._target_ else {}
         if "CSV" in conf._target_:
             extra = {"name": f"csv_{stage}"}
@@ -104,7 +105,7 @@ def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path:
         log.info("reusing cached 2D checkpoint %s", cached)
         return cached
     module = hydra.utils.instantiate(
-        cfg.model.stage2d, model_config=_container(cfg.model.stage2d.model)
+        cfg.model.stage2d, model_config=model_spec(_container(cfg.model.stage2d.model))
     )
     loggers = _loggers(cfg, "2d")
     trainer = _trainer(cfg, "2d", output_dir, loggers)
@@ -123,8 +124,7 @@ def train_3d(cfg: DictConfig, datamodule, output_dir: Path, ckpt_2d: Path) -> di
     module = hydra.utils.instantiate(
         cfg.model.stage3d,
         model2d_checkpoint=str(ckpt_2d),
-        expected_model2d=_container(cfg.model.stage2d.model),
-        class_names=None,
+        expected_model2d=model_spec(_container(cfg.model.stage2d.model)),
     )
     loggers = _loggers(cfg, "3d")
     trainer = _trainer(cfg, "3d", output_dir, loggers)

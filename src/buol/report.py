@@ -21,7 +21,11 @@ def format_table(metrics: Mapping[str, float], prefix: str = "") -> str:
         metrics: values in percent, keys as returned by ``PanopticReconstructionQuality``,
             optionally carrying ``prefix`` (e.g. ``"test/"``).
     """
-    header = "| " + " | ".join(c.upper().replace("_TH", "_th").replace("_ST", "_st") for c in SUMMARY_COLUMNS) + " |"
+    header = (
+        "| "
+        + " | ".join(c.upper().replace("_TH", "_th").replace("_ST", "_st") for c in SUMMARY_COLUMNS)
+        + " |"
+    )
     lines = [header, "|" + "---|" * len(SUMMARY_COLUMNS)]
     lines.append("| " + " | ".join(_get(metrics, prefix + c) for c in SUMMARY_COLUMNS) + " |")
     names = [n for n in CATEGORY_NAMES.values() if f"{prefix}prq/{n}" in metrics]

@@ -22,7 +22,7 @@ grouping_options:
 metric:
   _target_: buol.metrics.PanopticReconstructionQuality
   _partial_: true
-  protocol: dahnert
+  protocol: buol
   dataset: ${data.dataset}
 optimizer:
   _target_: torch.optim.Adam

@@ -14,7 +14,8 @@ def total_loss(losses: Mapping[str, Tensor]) -> Tensor:
     if bad:
         values = ", ".join(f"{name}={losses[name].detach().float().item():.4g}" for name in bad)
         raise FloatingPointError(
-            f"non-finite loss: {values}. Lower the learning rate or check the inputs of these terms."
+            f"non-finite loss: {values}. Lower the learning rate or check the inputs of "
+            "these terms."
         )
     return torch.stack([value for value in losses.values()]).sum()
 

@@ -12,7 +12,22 @@ from buol.lit.stage2d import STAGE_KEY
 
 # 2D-model settings the 3D stage depends on: a checkpoint that differs in one of them was
 # trained for another variant or data scale and cannot be lifted correctly.
-_MUST_MATCH = ("_target_", "num_classes", "num_planes", "image_size")
+_MUST_MATCH = ("target", "num_classes", "num_planes", "image_size")
+
+
+def model_spec(config: dict) -> dict:
+    """A Hydra model config as a plain spec ``{"target": dotted.path, **kwargs}``.
+
+    Specs carry no ``_target_`` key, so Hydra passes them to constructors untouched.
+    """
+    spec = {k: v for k, v in config.items() if k != "_target_"}
+    spec["target"] = config["_target_"]
+    return spec
+
+
+def build_model(spec: dict) -> nn.Module:
+    kwargs = {k: v for k, v in spec.items() if k != "target"}
+    return hydra.utils.get_class(spec["target"])(**kwargs)
 
 
 def _mismatch(stored: dict, expected: dict) -> list[str]:
@@ -29,7 +44,8 @@ def load_model2d(path: str | Path, expected: dict | None = None) -> tuple[nn.Mod
 
     Args:
         path: a checkpoint written by ``buol.lit.Stage2D``.
-        expected: the 2D model config of the current run; the checkpoint must agree on the keys
+        expected: the 2D model spec (``model_spec``) of the current run; the checkpoint
+            must agree on the keys
             the lifting depends on (``num_planes``, ``num_classes``, ``image_size``, class).
 
     Returns:
@@ -52,17 +68,19 @@ def load_model2d(path: str | Path, expected: dict | None = None) -> tuple[nn.Mod
         raise ValueError(f"2D checkpoint {path} does not record its model_config")
     problems = _mismatch(config, expected) if expected else []
     if problems:
-        raise ValueError(f"2D checkpoint {path} is incompatible with this run: " + "; ".join(problems))
+        raise ValueError(
+            f"2D checkpoint {path} is incompatible with this run: " + "; ".join(problems)
+        )
     return build_frozen(config, ckpt["state_dict"], source=str(path)), config
 
 
 def build_frozen(config: dict, state_dict: dict | None, source: str) -> nn.Module:
     """Instantiate ``config``, load the ``model.*`` weights of ``state_dict`` (if any), freeze."""
-    model = hydra.utils.instantiate(config)
+    model = build_model(config)
     if state_dict is None:
         return model.eval().requires_grad_(False)
     prefix = "model." if any(k.startswith("model.") for k in state_dict) else "model2d."
-    weights = {k[len(prefix):]: v for k, v in state_dict.items() if k.startswith(prefix)}
+    weights = {k[len(prefix) :]: v for k, v in state_dict.items() if k.startswith(prefix)}
     try:
         model.load_state_dict(weights, strict=True)
     except RuntimeError as err:

@@ -23,8 +23,9 @@ class Stage2D(L.LightningModule):
         loss: its loss (``buol.models.Loss2D``), returning named, weighted terms.
         optimizer: partial optimizer factory.
         scheduler: partial LR scheduler factory, stepped every iteration, or None.
-        model_config: the config the 2D model was built from; stored in the checkpoint so the
-            3D stage can rebuild the frozen 2D model from the checkpoint alone.
+        model_config: the spec the 2D model was built from (``buol.lit.frozen2d.model_spec``);
+            stored in the checkpoint so the 3D stage can rebuild the frozen 2D model from the
+            checkpoint alone.
     """
 
     def __init__(

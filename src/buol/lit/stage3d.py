@@ -68,8 +68,12 @@ class Stage3D(L.LightningModule):
         else:
             raise ValueError("Stage3D needs model2d_checkpoint (a Stage2D checkpoint)")
         self.save_hyperparameters(
-            {"model2d_config": model2d_config, "grouping": grouping, "dataset": dataset,
-             "grouping_options": grouping_options or {}}
+            {
+                "model2d_config": model2d_config,
+                "grouping": grouping,
+                "dataset": dataset,
+                "grouping_options": grouping_options or {},
+            }
         )
         self.lifting, self.model, self.loss = lifting, model, loss
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
@@ -92,7 +96,9 @@ class Stage3D(L.LightningModule):
     def _panoptic2d(self, out2d: dict[str, Tensor]) -> list:
         return [
             panoptic2d(
-                out2d["semantic2d"][b], out2d["center2d"][b], out2d["offset2d"][b],
+                out2d["semantic2d"][b],
+                out2d["center2d"][b],
+                out2d["offset2d"][b],
                 thing_ids=self.classes.things,
             )
             for b in range(out2d["semantic2d"].shape[0])
@@ -114,15 +120,20 @@ class Stage3D(L.LightningModule):
         if self.lifting.mode == "instance":
             extra["instance2d"], extra["instance_class"] = self._instance_inputs(pan2d)
         lifted = self.lifting(
-            depth=out2d["depth"], intrinsic=batch["intrinsic"], semantic2d=out2d["semantic2d"],
-            occupancy2d=out2d.get("occupancy2d"), **extra,
+            depth=out2d["depth"],
+            intrinsic=batch["intrinsic"],
+            semantic2d=out2d["semantic2d"],
+            occupancy2d=out2d.get("occupancy2d"),
+            **extra,
         )
         out3d = self.model(lifted)
         targets = batch
         if self.lifting.mode == "instance":
             targets = dict(batch)
             targets["instance_target"] = instance_channel_targets(
-                batch["instance3d"], batch["instance2d"], extra["instance2d"],
+                batch["instance3d"],
+                batch["instance2d"],
+                extra["instance2d"],
                 lifted["instance_channel"],
             )
         losses = self.loss(out3d, targets, lifted["mask"])
@@ -156,8 +167,11 @@ class Stage3D(L.LightningModule):
                 }
             frames.append(
                 panoptic_from_outputs(
-                    {k: v[b] for k, v in out3d.items()}, grouping=self.grouping,
-                    things=self.classes.things, **extra, **options,
+                    {k: v[b] for k, v in out3d.items()},
+                    grouping=self.grouping,
+                    things=self.classes.things,
+                    **extra,
+                    **options,
                 )
             )
         return frames
@@ -184,8 +198,12 @@ class Stage3D(L.LightningModule):
                 return
             image = (batch["image"][b].permute(1, 2, 0).clamp(0, 1) * 255).byte().cpu().numpy()
             self._samples.append(
-                (image, front_view(frame["semantic"]), front_view(batch["semantic3d"][b]),
-                 batch.get("frame", [""] * len(frames))[b])
+                (
+                    image,
+                    front_view(frame["semantic"]),
+                    front_view(batch["semantic3d"][b]),
+                    batch.get("frame", [""] * len(frames))[b],
+                )
             )
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
@@ -199,8 +217,12 @@ class Stage3D(L.LightningModule):
         self.log_dict({k: float(v) for k, v in values.items()}, sync_dist=False)
         log_category_chart(self.loggers, values, prefix)
         panels = [(s[0], s[1], s[2]) for s in self._samples]
-        log_samples(self.loggers, [_side_by_side(*p) for p in panels],
-                    [s[3] for s in self._samples], f"{prefix}samples")
+        log_samples(
+            self.loggers,
+            [_side_by_side(*p) for p in panels],
+            [s[3] for s in self._samples],
+            f"{prefix}samples",
+        )
         self._samples = []
         metric.reset()
 
@@ -216,7 +238,9 @@ class Stage3D(L.LightningModule):
     def configure_optimizers(self) -> dict:
         params = [p for n, p in self.named_parameters() if not n.startswith("model2d.")]
         return build_optimizers(
-            params, self.optimizer_factory, self.scheduler_factory,
+            params,
+            self.optimizer_factory,
+            self.scheduler_factory,
             self.trainer.estimated_stepping_batches,
         )
 

@@ -16,9 +16,19 @@ from buol.classes import CATEGORY_NAMES
 # One colour per category id 0..12 (0 = free space, black).
 PALETTE = np.array(
     [
-        [0, 0, 0], [174, 199, 232], [152, 223, 138], [31, 119, 180], [255, 187, 120],
-        [188, 189, 34], [140, 86, 75], [255, 152, 150], [214, 39, 40], [197, 176, 213],
-        [148, 103, 189], [196, 156, 148], [127, 127, 127],
+        [0, 0, 0],
+        [174, 199, 232],
+        [152, 223, 138],
+        [31, 119, 180],
+        [255, 187, 120],
+        [188, 189, 34],
+        [140, 86, 75],
+        [255, 152, 150],
+        [214, 39, 40],
+        [197, 176, 213],
+        [148, 103, 189],
+        [196, 156, 148],
+        [127, 127, 127],
     ],
     dtype=np.uint8,
 )
@@ -34,7 +44,9 @@ def front_view(semantic: torch.Tensor) -> np.ndarray:
     Axis 0 runs along -X and axis 1 along -Y, so both are reversed to look like the photo.
     """
     occupied = semantic > 0
-    first = torch.where(occupied.any(-1), occupied.float().argmax(-1), torch.zeros_like(semantic[..., 0]))
+    first = torch.where(
+        occupied.any(-1), occupied.float().argmax(-1), torch.zeros_like(semantic[..., 0])
+    )
     labels = torch.gather(semantic, -1, first[..., None])[..., 0]
     labels = labels.flip(0, 1).T  # rows = image rows (v), columns = image columns (u)
     return PALETTE[labels.clamp(0, len(PALETTE) - 1).cpu().numpy()]
@@ -58,8 +70,10 @@ def log_category_chart(loggers: Sequence, metrics: Mapping[str, float], prefix: 
         lg.experiment.log({f"{prefix}category_table": table, f"{prefix}prq_by_category": chart})
 
 
-def log_samples(loggers: Sequence, images: Sequence[np.ndarray], captions: Sequence[str], key: str) -> None:
-    """A few (H, W, 3) uint8 panels (input | 2D semantics | predicted 3D | GT 3D) as wandb images."""
+def log_samples(
+    loggers: Sequence, images: Sequence[np.ndarray], captions: Sequence[str], key: str
+) -> None:
+    """A few (H, W, 3) uint8 panels (input | predicted 3D | GT 3D front views) as wandb images."""
     targets = wandb_loggers(loggers)
     if not targets or not images:
         return

@@ -1,0 +1,1 @@
+"""The paper's ablation study on the embedded synthetic benchmark (sweeps + report)."""

@@ -1,0 +1,67 @@
+"""The BUOL paper's 3D-Front ablation numbers (Tables 4-5 and the appendix per-class table)."""
+
+from __future__ import annotations
+
+# Rows of the ablation study, keyed like the sweep's rows.
+ROWS = {
+    "td_pd_random": {"label": "TD-PD", "lifted": "Instance", "assignment": "random"},
+    "td_pd_category": {"label": "TD-PD (category)", "lifted": "Instance", "assignment": "category"},
+    "bu_3d": {"label": "BU-3D", "lifted": "Semantics", "assignment": "category"},
+    "bu": {"label": "BU", "lifted": "Semantics", "assignment": "category"},
+    "buol": {"label": "BUOL", "lifted": "Semantics", "assignment": "category"},
+}
+VARIANT_ROWS = ("td_pd_random", "bu_3d", "bu", "buol")  # Table 4
+ASSIGNMENT_ROWS = ("td_pd_random", "td_pd_category", "bu")  # Table 5
+
+SUMMARY = {  # PRQ, RSQ, RRQ, PRQ_th, PRQ_st
+    "td_pd_random": {"prq": 47.46, "rsq": 60.48, "rrq": 76.09, "prq_th": 42.25, "prq_st": 70.94},
+    "td_pd_category": {"prq": 48.92, "rsq": 61.20, "rrq": 77.48},
+    "bu_3d": {"prq": 46.73, "rsq": 59.17, "rrq": 76.68, "prq_th": 41.77, "prq_st": 69.07},
+    "bu": {"prq": 50.76, "rsq": 60.66, "rrq": 81.94, "prq_th": 46.80, "prq_st": 68.55},
+    "buol": {"prq": 54.01, "rsq": 63.81, "rrq": 82.99, "prq_th": 49.73, "prq_st": 73.30},
+}
+
+_CATEGORIES = (
+    "cabinet",
+    "bed",
+    "chair",
+    "sofa",
+    "table",
+    "desk",
+    "dresser",
+    "lamp",
+    "other_furniture",
+    "wall",
+    "floor",
+)
+PER_CATEGORY = {  # appendix table, PRQ per category (BU-3D and TD-PD-category not published)
+    "td_pd_random": dict(
+        zip(
+            _CATEGORIES,
+            (47.67, 59.00, 36.59, 51.96, 42.72, 38.70, 47.18, 12.47, 43.93, 62.22, 79.66),
+        )
+    ),
+    "bu": dict(
+        zip(
+            _CATEGORIES,
+            (54.81, 55.77, 43.10, 54.81, 50.60, 49.02, 49.23, 14.74, 49.15, 62.73, 74.37),
+        )
+    ),
+    "buol": dict(
+        zip(
+            _CATEGORIES,
+            (56.06, 64.13, 46.46, 56.61, 52.72, 52.08, 50.97, 17.44, 51.08, 64.63, 81.97),
+        )
+    ),
+}
+CATEGORIES = _CATEGORIES
+
+# Orderings the paper claims: (better row, worse row, what it shows).
+ORDERINGS = (
+    ("buol", "bu", "occupancy-aware lifting helps (BUOL > BU)"),
+    ("bu", "td_pd_random", "bottom-up beats top-down (BU > TD-PD)"),
+    ("buol", "td_pd_random", "BUOL beats the top-down baseline (BUOL > TD-PD)"),
+    ("bu", "bu_3d", "2D centers group better than 3D centers (BU > BU-3D)"),
+    ("bu", "td_pd_category", "semantic lifting beats category-sorted instance channels"),
+    ("td_pd_category", "td_pd_random", "category-sorted beats random instance channels"),
+)

@@ -1,0 +1,253 @@
+"""Collect an ablation sweep and render the paper's tables: ours (mean ± std over seeds) vs paper.
+
+    python -m ablations.report [--sweep outputs/ablation/<time>] [--out ablations/results]
+
+Writes ``tables.md``, ``summary.csv``, ``per_category.csv``, ``runs.csv`` and one PNG bar
+chart of PRQ by category per variant (plus ``prq_by_category.png`` with all variants).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from ablations import paper
+
+METRICS = ("prq", "rsq", "rrq", "prq_th", "prq_st")
+
+
+def collect(sweep: Path) -> dict[str, dict[int, dict[str, float]]]:
+    """row -> seed -> test metrics (without the ``test/`` prefix) of every finished job."""
+    runs: dict[str, dict[int, dict[str, float]]] = {}
+    for cfg_path in sorted(sweep.glob("*/.hydra/config.yaml")):
+        job = cfg_path.parent.parent
+        metrics_path = job / "test_metrics.json"
+        if not metrics_path.is_file():
+            continue  # unfinished or failed job: reported as missing, never as a number
+        cfg = OmegaConf.load(cfg_path)
+        row = cfg.get("row_name") or cfg.model.name
+        metrics = json.loads(metrics_path.read_text())
+        runs.setdefault(row, {})[int(cfg.seed)] = {
+            k.removeprefix("test/"): float(v) for k, v in metrics.items()
+        }
+    if not runs:
+        raise FileNotFoundError(f"no finished runs (test_metrics.json) under {sweep}")
+    return runs
+
+
+def stats(runs: dict[int, dict[str, float]], key: str) -> tuple[float, float, int] | None:
+    values = [m[key] for m in runs.values() if key in m]
+    if not values:
+        return None
+    std = statistics.stdev(values) if len(values) > 1 else 0.0
+    return statistics.fmean(values), std, len(values)
+
+
+def _cell(s: tuple[float, float, int] | None) -> str:
+    return "–" if s is None else f"{s[0]:.2f} ± {s[1]:.2f}"
+
+
+def _paper(value: float | None) -> str:
+    return "–" if value is None else f"{value:.2f}"
+
+
+def summary_table(
+    runs: dict, rows: tuple[str, ...], metrics: tuple[str, ...], first: str
+) -> list[str]:
+    head = [first] + [
+        f"{m.upper().replace('_TH', '_th').replace('_ST', '_st')} ours | paper" for m in metrics
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        label = (
+            paper.ROWS[row]["label"]
+            if first == "Method"
+            else (f"{paper.ROWS[row]['lifted']} | {paper.ROWS[row]['assignment']}")
+        )
+        cells = [
+            f"{_cell(stats(runs.get(row, {}), m))} | {_paper(paper.SUMMARY[row].get(m))}"
+            for m in metrics
+        ]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def category_table(runs: dict) -> list[str]:
+    rows = [r for r in paper.ROWS if r in runs]
+    head = ["category"] + [f"{paper.ROWS[r]['label']} ours | paper" for r in rows]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in paper.CATEGORIES:
+        cells = [
+            f"{_cell(stats(runs[r], f'prq/{c}'))} | {_paper(paper.PER_CATEGORY.get(r, {}).get(c))}"
+            for r in rows
+        ]
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def orderings(runs: dict) -> list[str]:
+    """Each ordering the paper claims, with our means, seed spreads and a plain verdict."""
+    lines = []
+    for better, worse, what in paper.ORDERINGS:
+        a, b = stats(runs.get(better, {}), "prq"), stats(runs.get(worse, {}), "prq")
+        if a is None or b is None:
+            lines.append(f"- {what}: not measured (missing runs)")
+            continue
+        gap = a[0] - b[0]
+        verdict = "holds" if gap > 0 else "does not hold"
+        spread = max(a[1], b[1])
+        clear = (
+            " (gap larger than the seed spread)"
+            if abs(gap) > spread
+            else (" (gap within the seed spread: not resolved by this sweep)")
+        )
+        lines.append(
+            f"- {what}: **{verdict}** — {a[0]:.2f} ± {a[1]:.2f} vs "
+            f"{b[0]:.2f} ± {b[1]:.2f} PRQ, gap {gap:+.2f}{clear}"
+        )
+    return lines
+
+
+def write_csvs(runs: dict, out: Path) -> None:
+    with open(out / "runs.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["row", "seed", *METRICS])
+        for row, seeds in runs.items():
+            for seed, m in sorted(seeds.items()):
+                w.writerow([row, seed, *(m.get(k, "") for k in METRICS)])
+    with open(out / "summary.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["row", "metric", "mean", "std", "seeds", "paper"])
+        for row in paper.ROWS:
+            for m in METRICS:
+                s = stats(runs.get(row, {}), m)
+                if s is not None:
+                    w.writerow(
+                        [row, m, f"{s[0]:.4f}", f"{s[1]:.4f}", s[2], paper.SUMMARY[row].get(m, "")]
+                    )
+    with open(out / "per_category.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["row", "category", "mean", "std", "seeds", "paper"])
+        for row in paper.ROWS:
+            for c in paper.CATEGORIES:
+                s = stats(runs.get(row, {}), f"prq/{c}")
+                if s is not None:
+                    w.writerow(
+                        [
+                            row,
+                            c,
+                            f"{s[0]:.4f}",
+                            f"{s[1]:.4f}",
+                            s[2],
+                            paper.PER_CATEGORY.get(row, {}).get(c, ""),
+                        ]
+                    )
+
+
+def plot(runs: dict, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = [r for r in paper.ROWS if r in runs]
+    x = np.arange(len(paper.CATEGORIES))
+    paths = []
+    fig_all, ax_all = plt.subplots(figsize=(12, 4))
+    width = 0.8 / max(len(rows), 1)
+    for i, row in enumerate(rows):
+        means = [(stats(runs[row], f"prq/{c}") or (0.0, 0.0, 0))[0] for c in paper.CATEGORIES]
+        stds = [(stats(runs[row], f"prq/{c}") or (0.0, 0.0, 0))[1] for c in paper.CATEGORIES]
+        fig, ax = plt.subplots(figsize=(9, 3.5))
+        ax.bar(x, means, yerr=stds, color="tab:blue", label="ours (synthetic)")
+        ref = paper.PER_CATEGORY.get(row)
+        if ref:
+            ax.scatter(
+                x,
+                [ref[c] for c in paper.CATEGORIES],
+                color="tab:red",
+                zorder=3,
+                label="paper (3D-Front)",
+            )
+        ax.set_xticks(x, paper.CATEGORIES, rotation=30, ha="right")
+        ax.set_ylabel("PRQ (%)")
+        ax.set_title(f"PRQ by category: {paper.ROWS[row]['label']}")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out / f"prq_by_category_{row}.png"
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        paths.append(path)
+        ax_all.bar(x + i * width, means, width, yerr=stds, label=paper.ROWS[row]["label"])
+    ax_all.set_xticks(x + 0.4 - width / 2, paper.CATEGORIES, rotation=30, ha="right")
+    ax_all.set_ylabel("PRQ (%)")
+    ax_all.legend(fontsize=8)
+    fig_all.tight_layout()
+    fig_all.savefig(out / "prq_by_category.png", dpi=100)
+    plt.close(fig_all)
+    return paths + [out / "prq_by_category.png"]
+
+
+def render(sweep: Path, out: Path) -> str:
+    runs = collect(sweep)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = sorted({s for r in runs.values() for s in r})
+    text = [
+        f"# Ablations on the synthetic benchmark (sweep `{sweep}`)",
+        "",
+        f"Seeds: {seeds}. Values: mean ± std over seeds, in %; paper values are 3D-Front.",
+        "",
+        "## Variants (paper Table 4)",
+        "",
+        *summary_table(runs, paper.VARIANT_ROWS, METRICS, "Method"),
+        "",
+        "## Lifting and instance-channel assignment (paper Table 5)",
+        "",
+        *summary_table(runs, paper.ASSIGNMENT_ROWS, METRICS[:3], "Lifted | Assignment"),
+        "",
+        "## PRQ per category",
+        "",
+        *category_table(runs),
+        "",
+        "## Which orderings of the paper hold here",
+        "",
+        *orderings(runs),
+        "",
+    ]
+    markdown = "\n".join(text)
+    (out / "tables.md").write_text(markdown)
+    write_csvs(runs, out)
+    plot(runs, out)
+    return markdown
+
+
+def latest_sweep(root: Path) -> Path:
+    sweeps = sorted(p for p in root.glob("*") if p.is_dir())
+    if not sweeps:
+        raise FileNotFoundError(f"no sweep folders under {root}; run `make ablations` first")
+    return sweeps[-1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--sweep",
+        type=Path,
+        default=None,
+        help="multirun folder (default: newest under outputs/ablation)",
+    )
+    parser.add_argument("--out", type=Path, default=Path("ablations/results"))
+    args = parser.parse_args(argv)
+    sweep = args.sweep or latest_sweep(Path("outputs/ablation"))
+    print(render(sweep, args.out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
