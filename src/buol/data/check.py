@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from buol.classes import FRONT3D
+from buol.data import front3d
 from buol.data.io import DataError, read_npz
 from buol.data.readers import (
     RawFrame,
@@ -34,6 +35,7 @@ from buol.data.readers import (
     read_dataset_info,
     read_frame,
     read_split,
+    split_frame,
 )
 from buol.geometry import FrustumGrid, Intrinsics
 
@@ -84,10 +86,19 @@ def _generated_frustum(lift: Intrinsics, grid_size: int, voxel_size: float) -> n
     return F.max_pool3d(mask, 3, stride=1, padding=1)[0, 0].bool().numpy()
 
 
-def _camera_problems(root: Path, raw: RawFrame, paths: dict[str, Path]) -> list[str]:
+def _camera_file(root: Path, frame: str, dataset: str) -> Path:
+    """Where the frame's camera comes from (the rgb image for the built-in 3D-Front camera)."""
+    paths = frame_paths(root, frame, dataset)
+    if dataset == "matterport":
+        return paths["intrinsic"]
+    json_intrinsic = read_dataset_info(root).intrinsic is not None
+    return front3d.intrinsic_source(root, *split_frame(frame), json_intrinsic) or paths["rgb"]
+
+
+def _camera_problems(root: Path, raw: RawFrame, dataset: str) -> list[str]:
     k = raw.intrinsics
     fov = [math.degrees(2 * math.atan(n / (2 * f))) for n, f in ((k.width, k.fx), (k.height, k.fy))]
-    where = paths.get("intrinsic", paths["rgb"])
+    where = _camera_file(root, raw.frame, dataset)
     if not all(MAX_FOV_DEG[0] <= a <= MAX_FOV_DEG[1] for a in fov):
         return [f"{where}: field of view {fov[0]:.1f} x {fov[1]:.1f} deg is implausible"]
     try:
@@ -138,7 +149,7 @@ def check_frame(
         raw = read_frame(root, frame, dataset)
     except (FileNotFoundError, DataError) as err:
         return [str(err)]
-    problems = _camera_problems(root, raw, paths)
+    problems = _camera_problems(root, raw, dataset)
     if not (raw.depth > 0).any():
         problems.append(f"{paths['depth']}: no valid (> 0) depth pixel")
     surface = raw.geometry < 1

@@ -74,3 +74,15 @@ def frame_intrinsics(
         matrix = read_npy(path, dtypes=("float32", "float64"))
         return checked_intrinsics(path, matrix, width, height)
     return dataset_intrinsics(root, width, height, json_intrinsic, json_image_size)
+
+
+def intrinsic_source(root: Path, scene: str, name: str, json_intrinsic: bool) -> Path | None:
+    """The file a frame's camera comes from, in the order above; None for the built-in one."""
+    for path, used in (
+        (frame_intrinsic_path(root, scene, name), True),
+        (root / "intrinsic.txt", True),
+        (root / "dataset.json", json_intrinsic),
+    ):
+        if used and path.is_file():
+            return path
+    return None
