@@ -261,8 +261,12 @@ def test_offset3d_matches_naive_loop_and_2d_offsets():
 
 def test_3d_targets_of_the_box_scene():
     frame, grid = box_scene(), make_grid()
+    wall = np.argwhere(frame.semantic3d == 10)[:40].T
+    frame.instance3d[tuple(wall)] = BOX_ID  # stuff voxels carrying the box id (as in Matterport)
     s = build_sample(frame, grid)
-    assert torch.equal(s["instance3d"], torch.from_numpy(frame.instance3d == BOX_ID).long())
+    box = (frame.instance3d == BOX_ID) & (frame.semantic3d == 3)
+    assert torch.equal(s["instance3d"], torch.from_numpy(box).long())
+    assert s["instance_class"][1] == 3  # majority ignores wall votes
     assert torch.equal(s["semantic3d"], torch.from_numpy(frame.semantic3d))
     assert s["geometry"].max() == grid.truncation and s["geometry"].dtype == torch.float32
     assert torch.equal(s["occupancy3d"], torch.from_numpy(frame.geometry < 3))

@@ -179,9 +179,11 @@ def _targets_3d(frame, grid, kept, centers, depth, dataset_mask, opts) -> dict:
     df = _tensor(frame.geometry).float()
     occupied = df < grid.truncation
     semantic3d = _tensor(frame.semantic3d).long()
-    numbered = renumber(kept.ids, _tensor(frame.instance3d).long())
-    categories = instance_categories(semantic3d, numbered, torch.from_numpy(kept.classes2d))
-    instance3d = numbered * is_in(semantic3d, opts.class_table.things)
+    instance3d = renumber(kept.ids, _tensor(frame.instance3d).long())
+    categories = instance_categories(semantic3d, instance3d, torch.from_numpy(kept.classes2d))
+    flat = instance3d.view(-1)
+    where = torch.nonzero(flat).squeeze(1)
+    flat[where[~is_in(semantic3d.view(-1)[where], opts.class_table.things)]] = 0  # stuff: id 0
     radius = grid.truncation + 1 if opts.band_radius is None else opts.band_radius
     members = instance_band(instance3d, semantic3d > 0, occupied, radius=radius)
     sigma3d = opts.center3d_sigma * grid.grid_size / REFERENCE_GRID
