@@ -1,4 +1,21 @@
-"""One training sample (the dict of ``docs/design.md``) from a raw frame and its frustum grid."""
+"""One training sample (the dict of ``docs/design.md``) from a raw frame and its frustum grid.
+
+Choices where the reference is silent or not deterministic:
+
+- GT instances are filtered on the stored 2D maps (full resolution); a kept instance that has
+  no pixel left after the nearest resize to (h, w) is dropped too, so every kept id has a 2D
+  center. Kept ids are renumbered 1..K in ascending raw-id order in 2D and 3D; more than
+  ``instance_slots - 1`` kept instances is an error (raise ``instance_slots``).
+- 2D targets are computed at (h, w) from the resized maps; 2D centers are mask means of pixel
+  indices (row, col), the heatmap peak sits at the rounded center.
+- ``offset3d`` x/y use the voxel's pixel index (floor of its projection, the pixel the lifting
+  reads), not the continuous projection: a voxel seen at a pixel of its own instance gets
+  exactly that pixel's ``offset2d``. Grouping must add the offsets to the same pixel indices.
+- The voxels of an instance for ``offset3d`` / ``offset3d_voxel`` / ``center3d`` are its
+  labelled voxels spread over the occupied band (``targets3d.instance_band``).
+- ``semantic3d`` keeps the stored labels (3D-Front: exactly the df < 1 voxels; Matterport also
+  labels voxels off the surface).
+"""
 
 from __future__ import annotations
 
