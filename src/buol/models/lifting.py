@@ -187,8 +187,8 @@ class Lifting(nn.Module):
             maps["channel"] = channel.gather(1, instance2d.reshape(b, h * w))
         return maps
 
-    def _select(self, flat_depth, intrinsic, h, w, semantic_index, room_mask) -> dict:
-        """(frame, voxel, pixel, plane, depth) of every lifted voxel, all (S,) tensors."""
+    def _select(self, flat_depth, intrinsic, h, w, semantic_index, room_mask) -> list[dict]:
+        """Per frame: voxel, pixel, plane and depth of every lifted voxel, (S_f,) tensors."""
         b = flat_depth.shape[0]
         bound = None
         if self.mode == "occupancy":
@@ -201,25 +201,26 @@ class Lifting(nn.Module):
             raise ValueError(f"room_mask has shape {tuple(room_mask.shape)}, expected "
                              f"({b}, {h}, {w})")
         keys = [tuple(round(float(v), 4) for v in k[[0, 1, 0, 1], [0, 1, 2, 2]]) for k in intrinsic]
-        parts = []
+        per_frame: list[dict[str, torch.Tensor]] = [{} for _ in range(b)]
         for key in dict.fromkeys(keys):
-            frames = torch.tensor([i for i, k in enumerate(keys) if k == key],
-                                  device=flat_depth.device)
+            frames = [i for i, k in enumerate(keys) if k == key]
             proj = self._projection(intrinsic[frames[0]], w, h, flat_depth.device)[1]
+
             if self.mode == "occupancy":
-                inside = proj.plane > plane_d[frames][:, proj.pixel] - self.front_margin
+                inside = proj.plane > _at(plane_d, frames, proj) - self.front_margin
                 if bound is not None:
-                    inside &= proj.plane < bound[frames][:, proj.pixel]
+                    inside &= proj.plane < _at(bound, frames, proj)
             else:
                 band = self.surface_band * self.grid_kwargs["voxel_size"]
-                inside = (proj.depth - flat_depth[frames][:, proj.pixel]).abs() <= band
+                inside = (proj.depth - _at(flat_depth, frames, proj)).abs() <= band
             if room_mask is not None:
-                inside &= room_mask.reshape(b, h * w)[frames][:, proj.pixel]
-            local, n = inside.nonzero(as_tuple=True)
-            parts.append((frames[local], proj.voxel[n], proj.pixel[n], proj.plane[n],
-                          proj.depth[n]))
-        names = ("frame", "voxel", "pixel", "plane", "depth")
-        return {name: torch.cat([p[i] for p in parts]) for i, name in enumerate(names)}
+                inside &= _at(room_mask.reshape(b, h * w), frames, proj)
+            local, n = inside.nonzero(as_tuple=True)  # sorted by frame
+            counts = torch.bincount(local, minlength=len(frames)).tolist()
+            for f, chosen in zip(frames, n.split(counts)):
+                per_frame[f] = {"voxel": proj.voxel[chosen], "pixel": proj.pixel[chosen],
+                                "plane": proj.plane[chosen], "depth": proj.depth[chosen]}
+        return per_frame
 
     @property
     def _plane_depth(self) -> float:
@@ -230,42 +231,47 @@ class Lifting(nn.Module):
         return torch.floor(depth * (m / self._plane_depth)).long().clamp_(0, m - 1)
 
     def _scatter(self, flat_depth, lifted, maps, b) -> dict[str, torch.Tensor]:
-        g3 = self.grid_kwargs["grid_size"] ** 3
-        shape = (self.grid_kwargs["grid_size"],) * 3
-        frame, voxel, pixel = lifted["frame"], lifted["voxel"], lifted["pixel"]
-        device = flat_depth.device
-        out: dict[str, torch.Tensor] = {}
+        """Dense volumes. One vectorised gather + index_copy_ per frame and output: measured
+        about 2x faster than a batched advanced-index put over (frame, voxel) pairs."""
+        g = self.grid_kwargs["grid_size"]
+        hw, device = flat_depth.shape[1], flat_depth.device
+        new = {"depth_code": torch.zeros(b, 2, g**3, device=device),
+               "mask": torch.zeros(b, g**3, dtype=torch.bool, device=device)}
         if "semantic" in maps:
-            src = maps["semantic"]
-            sem = torch.zeros(b, src.shape[1], g3, device=device, dtype=src.dtype)
-            # Channel-first views let one index_put write all C channels of every voxel.
-            sem.permute(1, 0, 2)[:, frame, voxel] = src.permute(1, 0, 2)[:, frame, pixel]
-            out["semantic"] = sem.view(b, -1, *shape)
+            new["semantic"] = flat_depth.new_zeros(b, maps["semantic"].shape[1], g**3,
+                                                   dtype=maps["semantic"].dtype)
         if "occupancy" in maps:
-            occ = maps["occupancy"]
-            volume = torch.zeros(b, g3, device=device, dtype=occ.dtype)
-            hw = flat_depth.shape[1]
-            volume[frame, voxel] = occ[frame, lifted["plane"] * hw + pixel]
-            out["occupancy"] = volume.view(b, 1, *shape)
-        if self.plane_depth_code:
-            step = self._plane_depth / self.grid_kwargs["num_planes"]
-            offset = (lifted["plane"] - self._plane(flat_depth[frame, pixel])).float() * step
-        else:
-            offset = lifted["depth"] - flat_depth[frame, pixel]
-        code = torch.zeros(b, 2, g3, device=device)
-        code[frame, 0, voxel] = offset.sign()
-        code[frame, 1, voxel] = offset.abs()
-        out["depth_code"] = code.view(b, 2, *shape)
+            new["occupancy"] = flat_depth.new_zeros(b, 1, g**3, dtype=maps["occupancy"].dtype)
         if "channel" in maps:
-            k1 = self.num_channels + 1
-            instance = torch.zeros(b, k1, g3, device=device)
-            instance[frame, maps["channel"][frame, pixel], voxel] = 1.0
-            out["instance"] = instance.view(b, k1, *shape)
+            new["instance"] = torch.zeros(b, self.num_channels + 1, g**3, device=device)
+        step = self._plane_depth / self.grid_kwargs["num_planes"]
+        for f, sel in enumerate(lifted):
+            voxel, pixel = sel["voxel"], sel["pixel"]
+            if "semantic" in maps:
+                new["semantic"][f].index_copy_(1, voxel, maps["semantic"][f].index_select(1, pixel))
+            if "occupancy" in maps:
+                occupancy = maps["occupancy"][f].index_select(0, sel["plane"] * hw + pixel)
+                new["occupancy"][f, 0].index_copy_(0, voxel, occupancy)
+            predicted = flat_depth[f].index_select(0, pixel)
+            if self.plane_depth_code:
+                offset = (sel["plane"] - self._plane(predicted)).float() * step
+            else:
+                offset = sel["depth"] - predicted
+            new["depth_code"][f].index_copy_(1, voxel, torch.stack((offset.sign(), offset.abs())))
+            if "channel" in maps:
+                channel = maps["channel"][f].index_select(0, pixel)
+                new["instance"][f].view(-1).index_fill_(0, channel * g**3 + voxel, 1.0)
+            new["mask"][f].index_fill_(0, voxel, True)
+        out = {key: value.view(b, -1, g, g, g) for key, value in new.items()}
+        out["mask"] = out["mask"][:, 0]
+        if "channel" in maps:
             out["instance_channel"] = maps["instance_channel"]
-        mask = torch.zeros(b, g3, dtype=torch.bool, device=device)
-        mask[frame, voxel] = True
-        out["mask"] = mask.view(b, *shape)
         return out
+
+
+def _at(per_pixel: torch.Tensor, frames: list[int], proj: VoxelProjection) -> torch.Tensor:
+    """(B, h * w) per-pixel values -> (len(frames), N) values at the projected voxels."""
+    return per_pixel[frames].index_select(1, proj.pixel)
 
 
 def _check_depth(depth: torch.Tensor) -> torch.Tensor:
