@@ -14,11 +14,14 @@ from scipy.ndimage import map_coordinates
 from buol.data.io import DataError, write_npz
 from buol.data.matterport import flip_xy
 from buol.data.readers import (
+    DatasetInfo,
     RawFrame,
     dataset_frustum_mask,
     frame_paths,
+    read_dataset_info,
     read_frame,
     read_split,
+    write_dataset_info,
     write_frame,
 )
 from buol.geometry import FRONT3D_INTRINSICS, FrustumGrid, Intrinsics, scaled_grid
@@ -311,6 +314,16 @@ def test_dataset_json_sizes_and_intrinsic(written):
     (root / "dataset.json").write_text("{not json")
     with pytest.raises(DataError, match="dataset.json"):
         _read(written)
+
+
+def test_dataset_info_round_trip(tmp_path):
+    assert read_dataset_info(tmp_path) == DatasetInfo()
+    info = DatasetInfo((64, 48), 32, 0.24, None, 0.5, 5.5)
+    write_dataset_info(tmp_path, info)
+    assert read_dataset_info(tmp_path) == info
+    (tmp_path / "dataset.json").write_text(json.dumps({"intrinsic": np.eye(3).tolist()}))
+    with pytest.raises(DataError, match="dataset.json: .*needs image_size"):
+        read_dataset_info(tmp_path)
 
 
 def test_intrinsic_sources_in_order(written):

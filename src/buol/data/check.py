@@ -68,21 +68,27 @@ class CheckReport:
 
 
 def _frame_grid(root: Path, raw: RawFrame) -> FrustumGrid:
-    """The frame's grid: lifting camera at half the image size, voxel size from dataset.json or
-    the paper's 7.68 m cube."""
-    k = raw.intrinsics
+    """The frame's grid: lifting camera at half the image size; voxel size and depth range from
+    dataset.json, else the paper's (7.68 m cube, 0.4-6 m)."""
+    k, info = raw.intrinsics, read_dataset_info(root)
     lift = k.rescale(max(k.width // 2, 2), max(k.height // 2, 2))
     g = raw.geometry.shape[0]
-    voxel = read_dataset_info(root).voxel_size or 7.68 / g
-    return FrustumGrid(intrinsics=lift, grid_size=g, voxel_size=voxel)
+    return FrustumGrid(
+        intrinsics=lift,
+        grid_size=g,
+        voxel_size=info.voxel_size or 7.68 / g,
+        depth_min=info.depth_min or 0.4,
+        depth_max=info.depth_max or 6.0,
+    )
 
 
 @lru_cache(maxsize=8)
-def _generated_frustum(lift: Intrinsics, grid_size: int, voxel_size: float) -> np.ndarray:
+def _generated_frustum(lift: Intrinsics, grid: tuple[int, float, float, float]) -> np.ndarray:
     """The generated mask grown by one voxel (26-neighbourhood): the shipped 3D-Front mask
-    differs from the generated one only on that band."""
-    grid = FrustumGrid(intrinsics=lift, grid_size=grid_size, voxel_size=voxel_size)
-    mask = grid.frustum_mask()[None, None].float()
+    differs from the generated one only on that band. ``grid``: size, voxel, depth range."""
+    g, voxel, near, far = grid
+    frustum = FrustumGrid(lift, grid_size=g, voxel_size=voxel, depth_min=near, depth_max=far)
+    mask = frustum.frustum_mask()[None, None].float()
     return F.max_pool3d(mask, 3, stride=1, padding=1)[0, 0].bool().numpy()
 
 
@@ -162,7 +168,8 @@ def check_frame(
         inside = frustum
     elif not problems:  # the generated mask needs a sane camera
         grid = _frame_grid(root, raw)
-        inside = _generated_frustum(grid.intrinsics, grid.grid_size, grid.voxel_size)
+        key = (grid.grid_size, grid.voxel_size, grid.depth_min, grid.depth_max)
+        inside = _generated_frustum(grid.intrinsics, key)
     else:
         return problems
     if inside.shape != raw.geometry.shape:

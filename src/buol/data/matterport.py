@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from buol.geometry import Intrinsics
+
 DEPTH_SCALE = 4000.0  # _d PNG value = metres * 4000
 
 
@@ -38,3 +40,10 @@ def frame_paths(root: Path, scene: str, name: str) -> dict[str, Path]:
 def flip_xy(volume: np.ndarray) -> np.ndarray:
     """Mirror a (..., G, G, G) volume on its x and y axes (storage <-> canonical; an involution)."""
     return np.ascontiguousarray(np.flip(volume, axis=(-3, -2)))
+
+
+def intrinsic_matrix(intrinsics: Intrinsics) -> np.ndarray:
+    """The (4, 4) float64 matrix of an ``_intrinsics_<a>.npy`` file."""
+    matrix = np.eye(4)
+    matrix[:3, :3] = intrinsics.matrix()
+    return matrix

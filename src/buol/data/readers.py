@@ -8,15 +8,17 @@ consistency and against the sizes the caller or ``dataset.json`` expects. File l
 
 Optional ``<root>/dataset.json`` (written by the synthetic benchmark; every key optional)::
 
-    {"image_size": [W, H], "grid_size": G, "voxel_size": s, "intrinsic": [[fx, 0, cx], ...]}
+    {"image_size": [W, H], "grid_size": G, "voxel_size": s, "intrinsic": [[fx, 0, cx], ...],
+     "depth_min": 0.4, "depth_max": 6.0}
 
 ``image_size`` / ``grid_size`` are enforced on every frame; ``intrinsic`` (3 x 3, valid at
-``image_size``) replaces the built-in 3D-Front camera; ``voxel_size`` (metres) is for the caller
-that builds the ``FrustumGrid``. Other keys are ignored.
+``image_size``) replaces the built-in 3D-Front camera; ``voxel_size`` and the depth range
+(metres) are for the caller that builds the ``FrustumGrid``. Other keys are ignored.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from dataclasses import dataclass
@@ -80,12 +82,15 @@ class RawFrame:
 
 @dataclass(frozen=True)
 class DatasetInfo:
-    """Contents of ``<root>/dataset.json`` (None = not given); ``intrinsic`` is (3, 3) float64."""
+    """Contents of ``<root>/dataset.json`` (None = not given); ``intrinsic`` is (3, 3) float64,
+    ``depth_min`` / ``depth_max`` the frustum's depth range in metres."""
 
     image_size: tuple[int, int] | None = None
     grid_size: int | None = None
     voxel_size: float | None = None
     intrinsic: np.ndarray | None = None
+    depth_min: float | None = None
+    depth_max: float | None = None
 
 
 def read_dataset_info(root: str | os.PathLike) -> DatasetInfo:
@@ -97,18 +102,23 @@ def read_dataset_info(root: str | os.PathLike) -> DatasetInfo:
         raw = json.loads(path.read_text())
         if not isinstance(raw, dict):
             raise ValueError("expected a JSON object")
-        size, grid, voxel, matrix = (raw.get(k) for k in DatasetInfo.__dataclass_fields__)
+        size, matrix = raw.get("image_size"), raw.get("intrinsic")
         if size is not None and len(size) != 2:
             raise ValueError(f"image_size must be [W, H], got {size}")
         intrinsic = None if matrix is None else np.asarray(matrix, dtype=np.float64)
         if intrinsic is not None and (intrinsic.shape != (3, 3) or size is None):
             raise ValueError("intrinsic must be 3x3 and needs image_size (where it is valid)")
-        return DatasetInfo(
-            image_size=None if size is None else (int(size[0]), int(size[1])),
-            grid_size=None if grid is None else int(grid),
-            voxel_size=None if voxel is None else float(voxel),
-            intrinsic=intrinsic,
-        )
+        scalars = {
+            key: None if raw.get(key) is None else kind(raw[key])
+            for key, kind in (
+                ("grid_size", int),
+                ("voxel_size", float),
+                ("depth_min", float),
+                ("depth_max", float),
+            )
+        }
+        image_size = None if size is None else (int(size[0]), int(size[1]))
+        return DatasetInfo(image_size=image_size, intrinsic=intrinsic, **scalars)
     except (OSError, TypeError, ValueError) as err:  # JSONDecodeError is a ValueError
         raise DataError(path, f"invalid dataset description ({err})") from err
 
@@ -116,9 +126,8 @@ def read_dataset_info(root: str | os.PathLike) -> DatasetInfo:
 def write_dataset_info(root: str | os.PathLike, info: DatasetInfo) -> None:
     """Write ``<root>/dataset.json`` (keys that are None are left out)."""
     fields = {
+        **dataclasses.asdict(info),
         "image_size": None if info.image_size is None else list(info.image_size),
-        "grid_size": info.grid_size,
-        "voxel_size": info.voxel_size,
         "intrinsic": None if info.intrinsic is None else np.asarray(info.intrinsic).tolist(),
     }
     with atomic_path(Path(root) / "dataset.json") as tmp:
@@ -224,10 +233,9 @@ def read_frame(
     frustum = None
     if dataset == "matterport":
         outside = read_npz(paths["geometry"], "mask", shape=geometry.shape, dtypes=[np.bool_])
-        frustum = matterport.flip_xy(~outside)
-        geometry = np.abs(matterport.flip_xy(geometry))
-        segmentation = matterport.flip_xy(segmentation)
-        weighting = matterport.flip_xy(weighting)
+        frustum, geometry, segmentation, weighting = map(
+            matterport.flip_xy, (~outside, np.abs(geometry), segmentation, weighting)
+        )
         matrix = read_npy(paths["intrinsic"], dtypes=FLOAT_DTYPES)
         intrinsics = checked_intrinsics(paths["intrinsic"], matrix, width, height)
     else:
@@ -267,7 +275,6 @@ def write_frame(root: str | os.PathLike, raw: RawFrame, dataset: str = "front3d"
     segmap = [raw.semantic2d, raw.instance2d]
     segmentation = np.stack((raw.semantic3d, raw.instance3d)).astype(np.int32)
     geometry, weighting = raw.geometry.astype(np.float32), raw.weighting.astype(np.float32)
-    matrix = raw.intrinsics.matrix()
     width, height = raw.intrinsics.width, raw.intrinsics.height
     if dataset == "matterport":
         if raw.frustum_mask is None:
@@ -278,16 +285,14 @@ def write_frame(root: str | os.PathLike, raw: RawFrame, dataset: str = "front3d"
         geometry, segmentation, weighting = map(
             matterport.flip_xy, (geometry, segmentation, weighting)
         )
-        matrix4 = np.eye(4)
-        matrix4[:3, :3] = matrix
-        write_npy(paths["intrinsic"], matrix4)
+        write_npy(paths["intrinsic"], matterport.intrinsic_matrix(raw.intrinsics))
     else:
         write_exr_depth(paths["depth"], raw.depth)
         geometry_arrays = {}
         info = read_dataset_info(root)
         default = front3d.dataset_intrinsics(root, width, height, info.intrinsic, info.image_size)
-        if not np.allclose(default.matrix(), matrix, rtol=0, atol=1e-9):
-            write_npy(front3d.frame_intrinsic_path(root, scene, name), matrix)
+        if not np.allclose(default.matrix(), raw.intrinsics.matrix(), rtol=0, atol=1e-9):
+            write_npy(front3d.frame_intrinsic_path(root, scene, name), raw.intrinsics.matrix())
     write_npz(paths["segmap"], data=np.stack(segmap, axis=-1).astype(np.uint32))
     write_npz(paths["geometry"], data=geometry, **geometry_arrays)
     write_npz(paths["segmentation"], data=segmentation)
