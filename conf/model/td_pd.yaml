@@ -12,5 +12,5 @@ stage3d:
     num_channels: 16
   model:
     fusion: instance
-    instance_channels: 16
+    instance_channels: 17  # K + 1: channel 0 is "no instance"
   grouping: channels

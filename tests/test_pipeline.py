@@ -1,0 +1,132 @@
+"""End to end: every variant x valid assignment through both stages with fast_dev_run.
+
+The synthetic benchmark is generated once per session at a tiny scale (64 x 48 images, 32^3
+voxels); each run trains one batch of the 2D stage, one of the 3D stage, validates and tests.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from buol.lit.variants import VALID_ASSIGNMENTS, check_combination
+from buol.pipeline import run
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+TINY = [
+    "data.synthetic.train=6",
+    "data.synthetic.val=2",
+    "data.synthetic.test=2",
+    "data.image_size=[64,48]",
+    "data.grid_size=32",
+    "data.voxel_size=0.24",
+    "data.num_planes=25",
+    "data.batch_size=2",
+    "data.num_workers=0",
+    "logger=csv",
+    "trainer.enable_progress_bar=false",
+]
+
+
+def tiny_config(tmp: Path, data_root: Path, *overrides: str) -> DictConfig:
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        return compose(
+            "train",
+            overrides=[
+                *TINY,
+                f"paths.root_dir={tmp}",
+                f"paths.output_dir={tmp}/run",
+                f"data.root={data_root}",
+                *overrides,
+            ],
+        )
+
+
+@pytest.fixture(scope="session")
+def data_root(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("synthetic") / "tiny"
+
+
+COMBINATIONS = [(m, a) for m, assignments in VALID_ASSIGNMENTS.items() for a in assignments]
+
+
+@pytest.mark.parametrize(("model", "assignment"), COMBINATIONS)
+def test_every_variant_runs_both_stages(tmp_path, data_root, model, assignment):
+    cfg = tiny_config(
+        tmp_path,
+        data_root,
+        f"model={model}",
+        f"assignment={assignment}",
+        "trainer.fast_dev_run=true",
+    )
+    run(cfg)
+    metrics = json.loads((tmp_path / "run" / "test_metrics.json").read_text())
+    assert 0.0 <= metrics["test/prq"] <= 100.0
+    assert (tmp_path / "run" / "test_table.md").read_text().startswith("| PRQ")
+
+
+def test_impossible_combination_fails_at_start_naming_the_valid_ones(tmp_path, data_root):
+    cfg = tiny_config(tmp_path, data_root, "model=bu", "assignment=random")
+    with pytest.raises(ValueError, match="model=bu cannot be combined with assignment=random"):
+        run(cfg)
+    with pytest.raises(ValueError, match="model=td_pd assignment=random|category"):
+        check_combination("td_pd", "semantic")
+
+
+def _train_2d(tmp: Path, data_root: Path, *overrides: str) -> Path:
+    cfg = tiny_config(tmp, data_root, "stage=2d", "trainer.fast_dev_run=true", *overrides)
+    run(cfg)
+    return tmp / "run" / "model2d.ckpt"
+
+
+def test_2d_checkpoint_of_another_configuration_is_rejected(tmp_path, data_root):
+    ckpt = _train_2d(tmp_path / "a", data_root, "data.num_planes=20")
+    cfg = tiny_config(tmp_path / "b", data_root, f"ckpt_2d={ckpt}", "trainer.fast_dev_run=true")
+    # Hydra wraps constructor errors; the message still names the checkpoint and the mismatch.
+    expected = r"model2d.ckpt is incompatible with this run: num_planes=20 \(this run expects 25\)"
+    with pytest.raises(Exception, match=expected):
+        run(cfg)
+
+
+def test_missing_2d_checkpoint_is_a_clear_error(tmp_path, data_root):
+    cfg = tiny_config(tmp_path, data_root, f"ckpt_2d={tmp_path}/nope.ckpt")
+    with pytest.raises(FileNotFoundError, match="nope.ckpt does not exist"):
+        run(cfg)
+
+
+def test_nan_loss_stops_with_the_loss_named():
+    from buol.lit.common import total_loss
+
+    losses = {"loss_depth": torch.tensor(1.0), "loss_occupancy2d": torch.tensor(float("nan"))}
+    with pytest.raises(FloatingPointError, match="loss_occupancy2d=nan"):
+        total_loss(losses)
+    assert total_loss({"a": torch.tensor(1.0), "b": torch.tensor(2.0)}).item() == 3.0
+
+
+def test_2d_stage_is_reused_from_the_cache(tmp_path, data_root):
+    """Two runs with the same 2D config: the second finds the cached 2D checkpoint."""
+    common = [
+        "trainer.limit_train_batches=1",
+        "trainer.limit_val_batches=1",
+        "trainer.limit_test_batches=1",
+        "budget.stage2d.max_epochs=1",
+        "budget.stage3d.max_epochs=1",
+    ]
+    first = tiny_config(
+        tmp_path / "one", data_root, "stage=2d", *common, f"paths.cache_dir={tmp_path}/cache"
+    )
+    run(first)
+    cached = list((tmp_path / "cache" / "stage2d").glob("*/model2d.ckpt"))
+    assert len(cached) == 1
+    mtime = cached[0].stat().st_mtime_ns
+    second = tiny_config(
+        tmp_path / "two", data_root, "stage=2d", *common, f"paths.cache_dir={tmp_path}/cache"
+    )
+    run(second)
+    assert cached[0].stat().st_mtime_ns == mtime  # reused, not retrained
+    assert not (tmp_path / "two" / "run" / "model2d.ckpt").exists()
