@@ -1,0 +1,324 @@
+"""Dense 3D building blocks: a ResNet-18 converted to 3D, an ASPP decoder, prediction heads.
+
+The official BUOL code runs these layers as sparse MinkowskiEngine convolutions; no sparse
+library is available on CPU, so they are dense ``Conv3d`` layers over the whole grid here. All
+tensors are float32 ``(B, C, D, H, W)`` volumes; strides are relative to the block input.
+
+Upsampling (decoder stages and the final stride-2 -> full-grid step) is trilinear with
+``align_corners=False`` everywhere: it maps output voxel ``x`` to input ``(x + 0.5) / 2 - 0.5``
+at any grid size, so there is no size-dependent drift (the official 128^3 -> 256^3
+``align_corners=True`` maps ``k`` to ``2.008 k``). Training and inference use the same layers, so
+the constant quarter-voxel phase relative to the strided convolutions is learned.
+"""
+
+from __future__ import annotations
+
+from itertools import product
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+Norm = Literal["batch", "instance"]
+
+
+def norm3d(kind: Norm, channels: int) -> nn.Module:
+    """A 3D norm layer: ``"batch"`` (BatchNorm3d) or ``"instance"`` (affine InstanceNorm3d).
+
+    The official code uses instance norm everywhere; on a dense grid its statistics include the
+    empty voxels that the sparse version never sees.
+    """
+    if kind == "batch":
+        return nn.BatchNorm3d(channels)
+    if kind == "instance":
+        return nn.InstanceNorm3d(channels, affine=True)
+    raise ValueError(f"unknown norm {kind!r}; expected 'batch' or 'instance'")
+
+
+class ConvNormReLU(nn.Sequential):
+    """Conv3d (no bias) -> norm -> ReLU with 'same' padding for odd kernels."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        *,
+        kernel_size: int = 3,
+        stride: int = 1,
+        dilation: int = 1,
+        norm: Norm = "batch",
+    ) -> None:
+        if kernel_size % 2 != 1:
+            raise ValueError(f"kernel_size must be odd, got {kernel_size}")
+        padding = dilation * (kernel_size // 2)
+        super().__init__(
+            nn.Conv3d(
+                in_channels, out_channels, kernel_size, stride, padding, dilation, bias=False
+            ),
+            norm3d(norm, out_channels),
+            nn.ReLU(inplace=True),
+        )
+
+
+class BasicBlock3d(nn.Module):
+    """ResNet BasicBlock in 3D: two 3^3 convs with a (projected when needed) identity path."""
+
+    def __init__(self, in_channels: int, out_channels: int, *, stride: int, norm: Norm) -> None:
+        super().__init__()
+        self.conv1 = ConvNormReLU(in_channels, out_channels, stride=stride, norm=norm)
+        self.conv2 = nn.Conv3d(out_channels, out_channels, 3, padding=1, bias=False)
+        self.norm2 = norm3d(norm, out_channels)
+        self.shortcut: nn.Module = nn.Identity()
+        if stride != 1 or in_channels != out_channels:
+            self.shortcut = nn.Sequential(
+                nn.Conv3d(in_channels, out_channels, 1, stride, bias=False),
+                norm3d(norm, out_channels),
+            )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.relu(self.norm2(self.conv2(self.conv1(x))) + self.shortcut(x), inplace=True)
+
+
+class ResNet3d(nn.Module):
+    """The four residual stages of a 3D ResNet-18 (BasicBlock [2, 2, 2, 2]); the stem is separate.
+
+    Args:
+        in_channels: channels of the stem output.
+        channels: widths of the four stages (res2..res5).
+        strides: stride of each stage; the default (1, 2, 2, 2) after a stride-2 stem gives
+            res2..res5 at strides 2, 4, 8, 16 of the grid.
+        norm: normalisation of every block.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        *,
+        channels: tuple[int, int, int, int],
+        strides: tuple[int, int, int, int] = (1, 2, 2, 2),
+        norm: Norm = "batch",
+    ) -> None:
+        super().__init__()
+        stages, width = [], in_channels
+        for out, stride in zip(channels, strides, strict=True):
+            stages.append(
+                nn.Sequential(
+                    BasicBlock3d(width, out, stride=stride, norm=norm),
+                    BasicBlock3d(out, out, stride=1, norm=norm),
+                )
+            )
+            width = out
+        self.stages = nn.ModuleList(stages)
+
+    def forward(self, x: Tensor) -> list[Tensor]:
+        """Returns ``[res2, res3, res4, res5]``, each (B, channels[i], D_i, H_i, W_i)."""
+        features = []
+        for stage in self.stages:
+            x = stage(x)
+            features.append(x)
+        return features
+
+
+class ASPP3d(nn.Module):
+    """Atrous spatial pyramid pooling in 3D (DeepLab / Panoptic-DeepLab).
+
+    A 1^3 branch, one dilated 3^3 branch per rate and a global-average branch, concatenated and
+    projected by 1^3 conv + norm + ReLU + dropout. The pooled branch has no norm: at batch 1 a
+    (1, C, 1, 1, 1) tensor has a single value per channel, which both norms reject in training.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        *,
+        rates: tuple[int, ...],
+        norm: Norm = "batch",
+        dropout: float = 0.5,
+    ) -> None:
+        super().__init__()
+        self.branches = nn.ModuleList(
+            [ConvNormReLU(in_channels, out_channels, kernel_size=1, norm=norm)]
+            + [ConvNormReLU(in_channels, out_channels, dilation=r, norm=norm) for r in rates]
+        )
+        self.pooled = nn.Sequential(nn.Conv3d(in_channels, out_channels, 1), nn.ReLU(inplace=True))
+        self.project = nn.Sequential(
+            ConvNormReLU(out_channels * (len(rates) + 2), out_channels, kernel_size=1, norm=norm),
+            nn.Dropout3d(dropout),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        pooled = self.pooled(x.mean(dim=(2, 3, 4), keepdim=True)).expand(-1, -1, *x.shape[2:])
+        return self.project(torch.cat([b(x) for b in self.branches] + [pooled], dim=1))
+
+
+def upsample(
+    x: Tensor,
+    size: tuple[int, ...] | torch.Size,
+    mode: Literal["trilinear", "nearest"] = "trilinear",
+) -> Tensor:
+    """Resize (B, C, d, h, w) to ``size``: trilinear, ``align_corners=False`` (module docstring),
+    or nearest."""
+    if mode == "nearest":
+        return F.interpolate(x, size=tuple(size), mode="nearest")
+    return F.interpolate(x, size=tuple(size), mode="trilinear", align_corners=False)
+
+
+def upsample_at(
+    x: Tensor, index: tuple[Tensor, Tensor, Tensor, Tensor], size: tuple[int, int, int]
+) -> Tensor:
+    """``upsample(x, size)[b, :, i, j, k]`` at given voxels without building the dense volume.
+
+    Same source coordinates and weights as the trilinear ``align_corners=False`` kernel
+    (src = (dst + 0.5) * in / out - 0.5, clamped to [0, in - 1]), so losses on a few voxels
+    of the full grid cost a gather instead of a full-grid upsampling.
+
+    Args:
+        x: (B, C, d, h, w) float volume.
+        index: (b, i, j, k), four (N,) int64 tensors of voxels of the (B, *size) grid.
+        size: the full grid (D, H, W).
+
+    Returns:
+        (N, C) float, the upsampled values at the voxels.
+    """
+    corners = []
+    for dst, n_in, n_out in zip(index[1:], x.shape[2:], size, strict=True):
+        src = ((dst.to(x.dtype) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
+        low = src.long()  # src >= 0, so truncation is floor
+        weight = (src - low)[:, None]
+        corners.append(((low, 1 - weight), ((low + 1).clamp(max=n_in - 1), weight)))
+    x = x.movedim(1, -1)
+    out = x.new_zeros(len(index[0]), x.shape[-1])
+    for (i, wi), (j, wj), (k, wk) in product(*corners):
+        out = out + x[index[0], i, j, k] * (wi * wj * wk)
+    return out
+
+
+class Decoder3d(nn.Module):
+    """Panoptic-DeepLab decoder in 3D: ASPP on res5, then three upsample + skip + fuse stages.
+
+    Each stage upsamples to the skip's size, concatenates a 1^3 projection of the skip and fuses
+    with a ``kernel_size``^3 conv and a 1^3 conv (the official code: 5^3 then 1^3, standing in
+    for Panoptic-DeepLab's depthwise-separable 5x5; dense depthwise 3D convs are slow on CPU).
+    The stage upsampling is nearest (the official code uses a learned transposed conv; the fuse
+    conv after it learns the interpolation, and on CPU trilinear costs 3-4x more).
+
+    Args:
+        in_channels: channels of res5.
+        skip_in_channels: channels of (res4, res3, res2).
+        skip_channels: widths of their projections.
+        channels: ASPP and decoder width.
+        rates: ASPP dilation rates.
+        kernel_size: fuse conv kernel (odd).
+        norm: normalisation.
+        dropout: ASPP dropout probability.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        *,
+        skip_in_channels: tuple[int, int, int],
+        skip_channels: tuple[int, int, int],
+        channels: int,
+        rates: tuple[int, ...],
+        kernel_size: int = 3,
+        norm: Norm = "batch",
+        dropout: float = 0.5,
+    ) -> None:
+        super().__init__()
+        self.aspp = ASPP3d(in_channels, channels, rates=rates, norm=norm, dropout=dropout)
+        self.projections = nn.ModuleList(
+            ConvNormReLU(c_in, c, kernel_size=1, norm=norm)
+            for c_in, c in zip(skip_in_channels, skip_channels, strict=True)
+        )
+        self.fuse = nn.ModuleList(
+            nn.Sequential(
+                ConvNormReLU(channels + c, channels, kernel_size=kernel_size, norm=norm),
+                ConvNormReLU(channels, channels, kernel_size=1, norm=norm),
+            )
+            for c in skip_channels
+        )
+
+    def forward(self, features: list[Tensor]) -> Tensor:
+        """features: ``[res2, res3, res4, res5]``; returns (B, channels) at res2's resolution."""
+        x = self.aspp(features[3])
+        for skip, project, fuse in zip(features[2::-1], self.projections, self.fuse, strict=True):
+            x = fuse(torch.cat([upsample(x, skip.shape[2:], mode="nearest"), project(skip)], 1))
+        return x
+
+
+class Heads3d(nn.Module):
+    """The prediction heads on one decoder's features.
+
+    Args:
+        in_channels: decoder width.
+        outputs: output name -> channels, e.g. ``{"occupancy3d": 1, "geometry": 1}``.
+        kernel_size: None for linear heads (one 1^3 conv with bias computes all outputs at
+            once); an odd int for Panoptic-DeepLab heads (per output a ``kernel_size``^3
+            Conv-norm-ReLU at the decoder width, then a 1^3 conv with bias).
+        norm: normalisation of the hidden layers.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        outputs: dict[str, int],
+        *,
+        kernel_size: int | None = None,
+        norm: Norm = "batch",
+    ) -> None:
+        super().__init__()
+        self.outputs = dict(outputs)
+        self.hidden = None
+        if kernel_size is not None:
+            self.hidden = nn.ModuleDict(
+                {
+                    name: ConvNormReLU(in_channels, in_channels, kernel_size=kernel_size, norm=norm)
+                    for name in outputs
+                }
+            )
+            self.predict = nn.ModuleDict(
+                {name: nn.Conv3d(in_channels, ch, 1) for name, ch in outputs.items()}
+            )
+        else:
+            self.predict = nn.Conv3d(in_channels, sum(outputs.values()), 1)
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        """x: (B, in_channels, d, h, w) -> {name: (B, channels, d, h, w)}."""
+        if self.hidden is None:
+            parts = self.predict(x).split(list(self.outputs.values()), dim=1)
+            return dict(zip(self.outputs, parts, strict=True))
+        return {name: self.predict[name](self.hidden[name](x)) for name in self.outputs}
+
+
+def dilate(mask: Tensor, kernel_size: int) -> Tensor:
+    """Cubic binary dilation of a bool volume.
+
+    Args:
+        mask: (B, D, H, W) bool.
+        kernel_size: odd edge length of the cube (the official code uses 5).
+
+    Returns:
+        (B, D, H, W) bool, True where any voxel of the centred cube is True.
+    """
+    if kernel_size < 1 or kernel_size % 2 != 1:
+        raise ValueError(f"dilation kernel_size must be a positive odd int, got {kernel_size}")
+    if mask.dim() != 4 or mask.dtype != torch.bool:
+        raise ValueError(f"mask must be (B, D, H, W) bool, got {tuple(mask.shape)} {mask.dtype}")
+    if kernel_size == 1:
+        return mask
+    # A cube is separable: OR of shifted copies along each axis in turn costs 3k boolean ops
+    # per voxel (max_pool3d on a float copy is ~30x slower on CPU).
+    r = kernel_size // 2
+    for dim in (1, 2, 3):
+        n = mask.shape[dim]
+        pad = [0] * 6
+        pad[2 * (3 - dim)] = pad[2 * (3 - dim) + 1] = r
+        padded = F.pad(mask, pad)
+        out = padded.narrow(dim, 0, n).clone()
+        for shift in range(1, kernel_size):
+            out |= padded.narrow(dim, shift, n)
+        mask = out
+    return mask

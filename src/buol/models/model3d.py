@@ -1,0 +1,249 @@
+"""The 3D model: a fusion stem, a 3D ResNet-18 encoder and three ASPP decoders with heads.
+
+Input is the lifting output of docs/design.md, output the "3D model" dict of the same page.
+Variants (paper §4.4): ``fusion="hadamard"`` is BUOL (eq. 3: Conv(semantic) ⊙ Conv(occupancy),
+concatenated with Conv(depth code)); ``"concat"`` is BU / BU-3D (Conv(semantic) ‖ Conv(depth
+code)); ``"instance"`` is TD-PD (Conv(instance channels) ‖ Conv(depth code)). BU-3D adds
+``center_head=True``, TD-PD sets ``instance_channels`` = K + 1 for its instance logits.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import torch
+from torch import Tensor, nn
+
+from buol.classes import NUM_LOGITS
+from buol.models.blocks3d import (
+    ConvNormReLU,
+    Decoder3d,
+    Heads3d,
+    Norm,
+    ResNet3d,
+    dilate,
+    upsample,
+)
+
+Fusion = Literal["hadamard", "concat", "instance"]
+
+# Lifting keys each stem reads (besides `mask`, which bounds the outputs).
+FUSION_KEYS: dict[str, tuple[str, ...]] = {
+    "hadamard": ("semantic", "occupancy", "depth_code"),
+    "concat": ("semantic", "depth_code"),
+    "instance": ("instance", "depth_code"),
+}
+
+# Widths of the official code (buol-official-code.md §8; sparse there, dense here). Too slow for
+# the CPU run; the benchmark reports its parameter count.
+PAPER_SCALE: dict[str, Any] = {
+    "stem_channels": 32,
+    "encoder_channels": (32, 64, 128, 256),
+    "decoder_channels": (64, 32, 32),
+    "skip_channels": (64, 32, 16),
+    "aspp_rates": (3, 6, 9),
+    "decoder_kernel": 5,
+    "head_kernel": 5,
+    "norm": "instance",
+}
+
+
+class Stem3d(nn.Module):
+    """Stride-2 Conv-norm-ReLU branches fused into ``channels`` features at half the grid.
+
+    Args:
+        fusion: ``"hadamard"``, ``"concat"`` or ``"instance"`` (module docstring).
+        main_channels: channels of the main input (13 semantic or K + 1 instance channels).
+        channels: output width (even); each branch has ``channels // 2``.
+        norm: normalisation.
+    """
+
+    def __init__(self, *, fusion: Fusion, main_channels: int, channels: int, norm: Norm) -> None:
+        super().__init__()
+        if fusion not in FUSION_KEYS:
+            raise ValueError(f"unknown fusion {fusion!r}; expected one of {sorted(FUSION_KEYS)}")
+        if channels % 2:
+            raise ValueError(f"stem_channels must be even (two branches), got {channels}")
+        half = channels // 2
+        self.fusion = fusion
+        self.main = ConvNormReLU(main_channels, half, stride=2, norm=norm)
+        self.depth = ConvNormReLU(2, half, stride=2, norm=norm)
+        self.occupancy = None
+        if fusion == "hadamard":
+            self.occupancy = ConvNormReLU(1, half, stride=2, norm=norm)
+
+    def forward(self, lifted: dict[str, Tensor]) -> Tensor:
+        """lifted: the dict of docs/design.md (validated by ``Model3D``); returns (B, channels)."""
+        main = self.main(lifted["instance" if self.fusion == "instance" else "semantic"])
+        if self.occupancy is not None:
+            main = main * self.occupancy(lifted["occupancy"])
+        return torch.cat([main, self.depth(lifted["depth_code"])], dim=1)
+
+
+class Model3D(nn.Module):
+    """Dense 3D encoder-decoder of BUOL and its baselines.
+
+    The stem halves the grid, the encoder reaches stride 16, the three decoders (semantic,
+    instance, geometry) come back to stride 2 and the heads are trilinearly upsampled to the
+    full grid (``align_corners=False``, see ``blocks3d``). Outside the lifted region dilated by
+    ``region_kernel`` the outputs hold the empty values of the official densification
+    (occupancy logit -1, geometry = truncation, everything else 0), so untrained voxels never
+    read as surface; the loss region of ``Loss3D`` must use the same kernel.
+
+    Args:
+        fusion: stem variant (module docstring).
+        num_classes: semantic logits C (13).
+        instance_channels: K + 1 instance channels of TD-PD (input of the ``"instance"`` stem and
+            width of the ``instance3d`` head); None for the bottom-up variants.
+        center_head: add the ``center3d`` head (BU-3D).
+        stem_channels: stem output width (even).
+        encoder_channels: res2..res5 widths.
+        decoder_channels: widths of the semantic, instance and geometry decoders and heads.
+        skip_channels: projection widths of the res4, res3, res2 skips.
+        aspp_rates: ASPP dilations at stride 16 (official (3, 6, 9) at 256^3 -> 16^3).
+        decoder_kernel: decoder fuse conv kernel (official 5).
+        head_kernel: None for linear 1^3 heads, else the hidden conv kernel of each head.
+        norm: ``"batch"`` or ``"instance"`` (official).
+        dropout: ASPP dropout.
+        region_kernel: dilation of ``lifted["mask"]`` bounding the outputs; None keeps every
+            voxel.
+        truncation: TDF truncation in voxels, the geometry value outside the region.
+    """
+
+    def __init__(
+        self,
+        *,
+        fusion: Fusion = "hadamard",
+        num_classes: int = NUM_LOGITS,
+        instance_channels: int | None = None,
+        center_head: bool = False,
+        stem_channels: int = 16,
+        encoder_channels: tuple[int, int, int, int] = (16, 32, 48, 64),
+        decoder_channels: tuple[int, int, int] = (32, 16, 16),
+        skip_channels: tuple[int, int, int] = (16, 16, 16),
+        aspp_rates: tuple[int, ...] = (1, 2, 3),
+        decoder_kernel: int = 3,
+        head_kernel: int | None = None,
+        norm: Norm = "batch",
+        dropout: float = 0.5,
+        region_kernel: int | None = 5,
+        truncation: float = 3.0,
+    ) -> None:
+        super().__init__()
+        if fusion == "instance" and not instance_channels:
+            raise ValueError("fusion='instance' (TD-PD) needs instance_channels = K + 1")
+        self.fusion = fusion
+        self.num_classes = num_classes
+        self.instance_channels = instance_channels
+        self.region_kernel = region_kernel
+        main_channels = instance_channels if fusion == "instance" else num_classes
+        self.stem = Stem3d(
+            fusion=fusion, main_channels=main_channels, channels=stem_channels, norm=norm
+        )
+        self.encoder = ResNet3d(stem_channels, channels=encoder_channels, norm=norm)
+        skip_in = (encoder_channels[2], encoder_channels[1], encoder_channels[0])
+        self.decoders = nn.ModuleDict(
+            {
+                name: Decoder3d(
+                    encoder_channels[3],
+                    skip_in_channels=skip_in,
+                    skip_channels=skip_channels,
+                    channels=width,
+                    rates=aspp_rates,
+                    kernel_size=decoder_kernel,
+                    norm=norm,
+                    dropout=dropout,
+                )
+                for name, width in zip(("semantic", "instance", "geometry"), decoder_channels)
+            }
+        )
+        heads = {
+            "semantic": {"semantic3d": num_classes},
+            "instance": {"offset3d": 3}
+            | ({"center3d": 1} if center_head else {})
+            | ({"instance3d": instance_channels} if instance_channels else {}),
+            "geometry": {"occupancy3d": 1, "geometry": 1},
+        }
+        self.heads = nn.ModuleDict(
+            {
+                name: Heads3d(width, heads[name], kernel_size=head_kernel, norm=norm)
+                for name, width in zip(("semantic", "instance", "geometry"), decoder_channels)
+            }
+        )
+        outputs = [name for group in heads.values() for name in group]
+        self.empty = {name: 0.0 for name in outputs} | {
+            "occupancy3d": -1.0,
+            "geometry": truncation,
+        }
+
+    def forward(self, lifted: dict[str, Tensor], *, dense: bool | None = None) -> dict[str, Tensor]:
+        """Predict the 3D outputs from the lifted features.
+
+        Args:
+            lifted: the lifting output of docs/design.md: float32 (B, c, G, G, G) volumes under
+                ``FUSION_KEYS[fusion]`` and ``mask`` (B, G, G, G) bool.
+            dense: True upsamples to the full grid (and, in eval mode, fills the empty values
+                outside the region); False returns the stride-2 head outputs
+                (B, c, ceil(G / 2), ...), which ``Loss3D`` samples at its voxels exactly as the
+                dense upsampling would, without building full-grid volumes (training on CPU
+                spends a third of its time on them otherwise). None (default): False in
+                training mode, True in eval mode.
+
+        Returns:
+            ``occupancy3d`` (B, 1, G, G, G) logits, ``geometry`` (B, 1, G, G, G) TDF in voxels,
+            ``semantic3d`` (B, C, G, G, G) logits, ``offset3d`` (B, 3, G, G, G) in the target
+            units; with ``center_head`` ``center3d`` (B, 1, G, G, G); with
+            ``instance_channels`` ``instance3d`` (B, K + 1, G, G, G) logits. All float32.
+        """
+        size = self._check(lifted)
+        features = self.encoder(self.stem(lifted))
+        coarse = {}
+        for name, decoder in self.decoders.items():
+            coarse |= self.heads[name](decoder(features))
+        if not (dense if dense is not None else not self.training):
+            return coarse
+        region = None
+        if self.region_kernel is not None and not self.training:
+            region = dilate(lifted["mask"], self.region_kernel)[:, None]
+        outputs = {}
+        for name, x in coarse.items():
+            out = upsample(x, size)
+            if region is not None:
+                out = torch.where(region, out, out.new_tensor(self.empty[name]))
+            outputs[name] = out
+        return outputs
+
+    def _check(self, lifted: dict[str, Tensor]) -> torch.Size:
+        """Raise a ValueError naming the key at fault; return the grid size (G, G, G)."""
+        expected = {
+            "semantic": self.num_classes,
+            "occupancy": 1,
+            "depth_code": 2,
+            "instance": self.instance_channels,
+        }
+        keys = FUSION_KEYS[self.fusion]
+        shape = None
+        for key in keys:
+            if key not in lifted:
+                raise ValueError(
+                    f"lifting output lacks key {key!r} needed by fusion={self.fusion!r} "
+                    f"(needs {list(keys)}, got {sorted(lifted)})"
+                )
+            x = lifted[key]
+            if x.dim() != 5 or x.shape[1] != expected[key] or not x.is_floating_point():
+                raise ValueError(
+                    f"lifted[{key!r}] must be float (B, {expected[key]}, G, G, G), "
+                    f"got {tuple(x.shape)} {x.dtype}"
+                )
+            if shape is not None and (x.shape[0], *x.shape[2:]) != shape:
+                raise ValueError(
+                    f"lifted[{key!r}] has batch/grid {(x.shape[0], *x.shape[2:])}, "
+                    f"but lifted[{keys[0]!r}] has {shape}"
+                )
+            shape = (x.shape[0], *x.shape[2:])
+        if self.region_kernel is not None:
+            mask = lifted.get("mask")
+            if mask is None or mask.dtype != torch.bool or tuple(mask.shape) != shape:
+                got = "missing" if mask is None else f"{tuple(mask.shape)} {mask.dtype}"
+                raise ValueError(f"lifted['mask'] must be bool {shape}, got {got}")
+        return lifted[keys[0]].shape[2:]
