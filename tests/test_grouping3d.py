@@ -30,11 +30,11 @@ GRID = FrustumGrid(FRONT3D_INTRINSICS.rescale(16, 12), grid_size=G, voxel_size=0
 CHAIR, TABLE, SOFA, WALL = 3, 5, 4, 10
 
 
-def _pixel(i: int, j: int, k: int) -> tuple[float, float]:
-    """Continuous (u, v) of a voxel, from the frustum formulas written out."""
+def _pixel(i: int, j: int, k: int) -> tuple[int, int]:
+    """Pixel (u, v) of a voxel (floored projection), from the frustum formulas written out."""
     c, s, intr = GRID.centre, GRID.voxel_size, GRID.intrinsics
     x, y, z = (c[0] - i) * s, (c[1] - j) * s, (k - c[2]) * s
-    return intr.fx * x / z + intr.cx, intr.fy * y / z + intr.cy
+    return math.floor(intr.fx * x / z + intr.cx), math.floor(intr.fy * y / z + intr.cy)
 
 
 def test_extract_surface_against_loop():

@@ -93,17 +93,25 @@ def merge_panoptic(
                          "must be equal (G, G, G) volumes")
     if instance.numel() and int(instance.max()) >= LABEL_DIVISOR:
         raise ValueError(f"instance ids must stay below {LABEL_DIVISOR}")
-    is_thing = torch.isin(semantic, torch.tensor(things, device=semantic.device))
-    labelled = (semantic > 0) & (~is_thing | (instance > 0))
-    panoptic = torch.where(labelled, semantic * LABEL_DIVISOR + instance * is_thing, 0)
-    _, inverse, counts = panoptic.unique(return_inverse=True, return_counts=True)
-    panoptic = torch.where((counts < min_segment_voxels)[inverse], 0, panoptic)
+    # Labelled voxels are sparse (surface only): every step below works on their indices.
+    index = semantic.reshape(-1).nonzero().squeeze(1)
+    labels, ids = semantic.reshape(-1)[index], instance.reshape(-1)[index]
+    is_thing = torch.isin(labels, torch.tensor(things, device=labels.device))
+    keep = ~is_thing | (ids > 0)
+    index, segment = index[keep], (labels * LABEL_DIVISOR + ids * is_thing)[keep]
+    _, inverse, counts = segment.unique(return_inverse=True, return_counts=True)
+    large = (counts >= min_segment_voxels)[inverse]
+    panoptic = torch.zeros_like(semantic)
+    panoptic.view(-1)[index[large]] = segment[large]
     if surface is not None and fill_radius:
         panoptic = fill_holes(panoptic, surface & (panoptic == 0), radius=fill_radius)
-    semantic, instance = panoptic // LABEL_DIVISOR, panoptic % LABEL_DIVISOR
-    _, thing_inverse = panoptic[instance > 0].unique(return_inverse=True)
-    instance = instance.clone()
-    instance[instance > 0] = thing_inverse + 1
+    index = panoptic.view(-1).nonzero().squeeze(1)
+    segment = panoptic.view(-1)[index]
+    ids = segment % LABEL_DIVISOR
+    semantic, instance = torch.zeros_like(panoptic), torch.zeros_like(panoptic)
+    semantic.view(-1)[index] = segment // LABEL_DIVISOR
+    things_at = ids > 0
+    instance.view(-1)[index[things_at]] = segment[things_at].unique(return_inverse=True)[1] + 1
     return semantic, instance
 
 
