@@ -1,0 +1,3 @@
+from buol.data.synthetic.cli import main
+
+raise SystemExit(main())
