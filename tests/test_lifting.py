@@ -193,7 +193,8 @@ def test_instance_mode_matches_loop():
     instance2d = torch.randint(0, 6, (2, H, W), generator=gen)
     inputs = {"depth": inputs["depth"], "instance2d": instance2d}
     lift = Lifting(mode="instance", assignment="random", **GRID_KW)
-    lifted = lift(intrinsic=_matrix(K0), generator=torch.Generator().manual_seed(4), **inputs)
+    lifted = lift(intrinsic=_matrix(K0), generator=torch.Generator().manual_seed(4),
+                  semantic2d=torch.randn(2, C, H, W), **inputs)  # semantics are not lifted
     channel = lifted["instance_channel"]
     assert lifted["instance"].shape == (2, 17, G, G, G) and "semantic" not in lifted
     naive = _naive_lift("surface", {**inputs, "semantic2d": torch.zeros(2, C, H, W)}, [K0, K0],

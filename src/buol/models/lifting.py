@@ -12,7 +12,8 @@ that depends on the mode:
 - ``"surface"`` (BU, BU-3D; Dahnert et al.): voxels with ``|z - d| <= surface_band * voxel_size``
   (z-depth along the voxel's pixel ray). Channels: semantic softmax, depth code.
 - ``"instance"`` (TD-PD): the same band; the 2D instance masks become one-hot channels
-  (``buol.models.instance_channels``), plus the semantics when given.
+  (``buol.models.instance_channels``); no semantic volume (design contract), which also
+  saves the (B, 13, G, G, G) float32 volume (0.87 GB per frame at 256^3).
 
 The predicted depth d is detached (official code); softmax and sigmoid keep their gradients.
 All channels are 0 outside the lifted region (``mask``).
@@ -141,7 +142,8 @@ class Lifting(nn.Module):
         Args:
             depth: (B, 1, h, w) or (B, h, w) float32 predicted depth, metres (detached here).
             intrinsic: (B, 3, 3) or (3, 3) float K at the lifting resolution (h, w).
-            semantic2d: (B, C, h, w) float logits; required by occupancy/surface modes.
+            semantic2d: (B, C, h, w) float logits; required by occupancy/surface modes,
+                ignored by the instance mode.
             occupancy2d: (B, M, h, w) float multi-plane occupancy logits; occupancy mode.
             instance2d: (B, h, w) int64 2D instance ids (0 = none); instance mode.
             instance_class: (B, N + 1) int64 category of id i at index i; needed by
@@ -168,8 +170,7 @@ class Lifting(nn.Module):
                     generator) -> dict[str, torch.Tensor]:
         """Per-pixel sources, flattened to (B, ..., h * w)."""
         maps: dict[str, torch.Tensor] = {}
-        need_semantic = self.mode != "instance"
-        if semantic2d is not None or need_semantic:
+        if self.mode != "instance":
             _check_map("semantic2d", semantic2d, b, h, w)
             maps["semantic"] = semantic2d.softmax(1).reshape(b, -1, h * w)
             maps["semantic_index"] = semantic2d.detach().argmax(1)
