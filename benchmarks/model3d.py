@@ -8,6 +8,7 @@ memory of the process, and the parameter counts of the CPU default and the paper
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import statistics
 import time
@@ -72,37 +73,59 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
 
 
+def timed(fn, steps: int) -> tuple[list[float], list[float]]:
+    """Wall and process-CPU seconds of ``steps`` calls after one warm-up call."""
+    walls, cpus = [], []
+    for step in range(steps + 1):
+        wall, cpu = time.perf_counter(), time.process_time()
+        fn()
+        if step:  # step 0 warms up the allocator and the oneDNN kernels
+            walls.append(time.perf_counter() - wall)
+            cpus.append(time.process_time() - cpu)
+    return walls, cpus
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--grid", type=int, default=64)
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--fusion", default="hadamard", choices=sorted(FUSION_KEYS))
+    parser.add_argument("--bf16", action="store_true", help="CPU autocast (Lightning bf16-mixed)")
     args = parser.parse_args()
 
     model = Model3D(fusion=args.fusion)
     loss_fn = Loss3D()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
     lifted, targets = synthetic_sample(args.batch, args.grid, args.fusion)
-    rss_before = peak_rss_mib()
-    times = []
-    for step in range(args.steps + 1):
-        start = time.perf_counter()
-        outputs = model(lifted)
-        loss = sum(loss_fn(outputs, targets, lifted["mask"]).values())
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16)
+
+    def train_step() -> None:
+        with autocast:
+            outputs = model(lifted)  # training mode: stride-2 outputs, sampled by the loss
+            loss = sum(loss_fn(outputs, targets, lifted["mask"]).values())
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        if step:  # step 0 warms up allocator and kernels
-            times.append(time.perf_counter() - start)
-    per_sample = statistics.median(times) / args.batch
+
+    def eval_step() -> None:
+        with torch.no_grad(), autocast:
+            loss_fn(model(lifted), targets, lifted["mask"])  # eval mode: dense full grid
+
+    rss_before = peak_rss_mib()
+    train_wall, train_cpu = timed(train_step, args.steps)
+    model.eval()
+    eval_wall, _ = timed(eval_step, args.steps)
     count = sum(p.numel() for p in model.parameters())
     paper = sum(p.numel() for p in Model3D(fusion=args.fusion, **PAPER_SCALE).parameters())
+    med = statistics.median
     print(
-        f"grid {args.grid}^3, batch {args.batch}, fusion {args.fusion}, "
-        f"threads {torch.get_num_threads()}\n"
-        f"forward+backward+step: {per_sample:.3f} s/sample "
-        f"(median of {args.steps} steps: {[round(t, 3) for t in times]} s/batch)\n"
+        f"grid {args.grid}^3, batch {args.batch}, fusion {args.fusion}, bf16 {args.bf16}, "
+        f"threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.1f}\n"
+        f"train forward+backward+step: {med(train_wall) / args.batch:.3f} s/sample wall, "
+        f"{med(train_cpu) / args.batch:.3f} s/sample CPU (medians of {args.steps} steps; "
+        f"wall per batch {[round(t, 2) for t in train_wall]})\n"
+        f"eval forward (dense) + loss: {med(eval_wall) / args.batch:.3f} s/sample wall\n"
         f"peak RSS: {peak_rss_mib():.0f} MiB (before the first step: {rss_before:.0f} MiB)\n"
         f"parameters: CPU default {count:,}, paper scale {paper:,}"
     )

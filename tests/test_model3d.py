@@ -137,6 +137,18 @@ def test_training_mode_returns_stride2_outputs_and_same_loss_as_dense() -> None:
         torch.testing.assert_close(coarse[key], dense[key], rtol=1e-5, atol=1e-6)
 
 
+def test_bf16_autocast_gives_float32_outputs_and_finite_loss() -> None:
+    model = Model3D(**VARIANTS["instance"], **SMALL)
+    lifted, batch = lifted_input("instance", 2, 16), targets(2, 16)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(lifted)
+        losses = Loss3D()(out, batch, lifted["mask"])
+    assert all(v.dtype == torch.float32 for v in out.values())
+    total = sum(losses.values())
+    total.backward()
+    assert torch.isfinite(total) and torch.isfinite(model.stem.main[0].weight.grad).all()
+
+
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
 def test_gradients_reach_every_stem_branch(variant: str) -> None:
     model = Model3D(**VARIANTS[variant], **SMALL)

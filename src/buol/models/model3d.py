@@ -85,10 +85,12 @@ class Model3D(nn.Module):
 
     The stem halves the grid, the encoder reaches stride 16, the three decoders (semantic,
     instance, geometry) come back to stride 2 and the heads are trilinearly upsampled to the
-    full grid (``align_corners=False``, see ``blocks3d``). Outside the lifted region dilated by
-    ``region_kernel`` the outputs hold the empty values of the official densification
-    (occupancy logit -1, geometry = truncation, everything else 0), so untrained voxels never
-    read as surface; the loss region of ``Loss3D`` must use the same kernel.
+    full grid (``align_corners=False``, see ``blocks3d``). In training mode ``forward`` returns
+    the stride-2 head outputs by default, which ``Loss3D`` samples where it needs them; in eval
+    mode it returns the full grid, and outside the lifted region dilated by ``region_kernel``
+    the outputs hold the empty values of the official densification (occupancy logit -1,
+    geometry = truncation, everything else 0), so untrained voxels never read as surface. The
+    loss region of ``Loss3D`` must use the same kernel. Outputs are float32 under autocast too.
 
     Args:
         fusion: stem variant (module docstring).
@@ -199,7 +201,8 @@ class Model3D(nn.Module):
         features = self.encoder(self.stem(lifted))
         coarse = {}
         for name, decoder in self.decoders.items():
-            coarse |= self.heads[name](decoder(features))
+            heads = self.heads[name](decoder(features))
+            coarse |= {key: x.float() for key, x in heads.items()}  # bf16 under autocast
         if not (dense if dense is not None else not self.training):
             return coarse
         region = None
