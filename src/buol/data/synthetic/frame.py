@@ -1,10 +1,11 @@
 """One frame of the synthetic benchmark: camera, 2D renders and 3D ground truth as arrays.
 
 A frame is accepted when 90 % of its pixels see a surface inside the depth range, 1 to 12 thing
-instances are visible, and the visible things are exactly the things with labelled voxels in
-the frustum (as in the 3D-Front frames Dahnert et al. kept, whose 2D and 3D instance sets
-agree); otherwise the camera is drawn again from the same frame generator. Things hidden in 2D
-are left out of the 3D ground truth; their removal changes no pixel.
+instances are visible, the largest covers 2 % of the image, and the visible things are exactly
+the things with labelled voxels in the frustum (as in the 3D-Front frames Dahnert et al. kept,
+whose 2D and 3D instance sets agree); otherwise the camera is drawn again from the same frame
+generator. Things hidden in 2D are left out of the 3D ground truth; their removal changes no
+pixel.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from buol.geometry import FRONT3D_INTRINSICS, FrustumGrid, Intrinsics
 
 MAX_INSTANCES = 12
 MIN_VALID_PIXELS = 0.9
+MIN_LARGEST_THING = 0.02  # of the image: a frame is about furniture, not a sliver at its edge
 
 
 @dataclass(frozen=True)
@@ -120,8 +122,9 @@ def try_frame(scene: Scene, camera: Camera, rng: np.random.Generator, setup: Fra
     semantic2d = np.where(hit, prims.semantic[hits.index], 0)
     instance2d = np.where(hit, prims.instance[hits.index], 0)
     in_range = (hits.depth >= setup.depth_min) & (hits.depth <= setup.depth_max)
-    visible = np.unique(instance2d[_thing(semantic2d)])
-    if in_range.mean() < MIN_VALID_PIXELS or not 1 <= len(visible) <= MAX_INSTANCES:
+    visible, pixels = np.unique(instance2d[_thing(semantic2d)], return_counts=True)
+    if (in_range.mean() < MIN_VALID_PIXELS or not 1 <= len(visible) <= MAX_INSTANCES
+            or pixels.max() < MIN_LARGEST_THING * hit.size):
         return None
 
     keep = prims.solid & (~_thing(prims.semantic) | np.isin(prims.instance, visible))

@@ -3,14 +3,15 @@
 Textures are solid (functions of the hit point in the primitive's local frame, metres), so no
 uv mapping is needed: wood grain along the longer horizontal axis, a fabric weave, floor planks
 and tiles, multicoloured book spines and wallpaper stripes. Light: ambient + a directional light
-+ a point light under the ceiling centre (Lambert, inverse-square-like falloff); then a random
-exposure and Gaussian sensor noise.
++ a point light under the ceiling centre (Lambert, inverse-square-like falloff), soft contact
+shadows on the floor around furniture; then a random exposure and Gaussian sensor noise.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from buol.classes import FLOOR
 from buol.data.synthetic.primitives import (
     BOOKS,
     FABRIC,
@@ -76,11 +77,28 @@ def albedo(prims: Primitives, hits: Hits) -> np.ndarray:
     return np.clip(out, 0.0, 1.0).reshape(hits.points.shape)
 
 
+def contact_shadow(scene: Scene, hits: Hits, strength: float = 0.45, reach: float = 0.15
+                   ) -> np.ndarray:
+    """(H, W) float64 light factor: floor points under and next to furniture get darker,
+    ``1 - strength * exp(-d / reach)`` with d the distance to the nearest footprint box."""
+    factor = np.ones(hits.depth.shape)
+    floor = (hits.index >= 0) & (scene.primitives.semantic[hits.index] == FLOOR)
+    if not floor.any() or not len(scene.footprints):
+        return factor
+    x, z = hits.points[floor][:, 0, None], hits.points[floor][:, 2, None]
+    x0, x1, z0, z1 = scene.footprints.T
+    dx = np.maximum(np.maximum(x0 - x, x - x1), 0.0)
+    dz = np.maximum(np.maximum(z0 - z, z - z1), 0.0)
+    factor[floor] = 1.0 - strength * np.exp(-np.hypot(dx, dz).min(axis=1) / reach)
+    return factor
+
+
 def shade(scene: Scene, hits: Hits, rng: np.random.Generator, noise: float = 0.012) -> np.ndarray:
-    """(H, W, 3) uint8 image: albedo x (ambient + directional + point light), exposure, noise."""
+    """(H, W, 3) uint8 image: albedo x (ambient + directional + point light) x contact shadow,
+    exposure, noise."""
     prims = scene.primitives
     n = normals(prims, hits)
-    colour = albedo(prims, hits)
+    colour = albedo(prims, hits) * contact_shadow(scene, hits)[..., None]
     lx, h, lz = scene.size
     to_lamp = np.array([lx / 2, h - 0.3, lz / 2]) - hits.points
     distance = np.linalg.norm(to_lamp, axis=-1, keepdims=True)
