@@ -23,7 +23,7 @@ from buol.data.synthetic import generate as gen
 from buol.data.synthetic.cli import main
 from buol.data.synthetic.frame import FrameSetup
 from buol.data.synthetic.primitives import BOX
-from buol.data.synthetic.raycast import camera_rays, raycast
+from buol.data.synthetic.raycast import camera_rays, normals, raycast
 from buol.data.synthetic.scene import sample_camera, sample_scene
 from buol.data.synthetic.voxelize import distance_field
 from buol.geometry import FRONT3D_INTRINSICS, FrustumGrid
@@ -206,6 +206,11 @@ def test_raycast_matches_sphere_tracing():
         t += np.where(converged, 0.0, step / np.linalg.norm(rays[pick], axis=1))
     assert converged.mean() > 0.9
     assert np.allclose(t[converged], hits.depth.ravel()[pick][converged], atol=1e-6)
+    # normals: a step of 1 mm along the normal leaves the surface by 1 mm (away from edges)
+    points = hits.points.reshape(-1, 3)[pick]
+    off, _ = _naive_distance(scene.primitives,
+                             points + 1e-3 * normals(scene.primitives, hits).reshape(-1, 3)[pick])
+    assert np.mean(np.abs(off - 1e-3) < 1e-6) > 0.95
     _, nearest = _naive_distance(scene.primitives, camera.position + t[:, None] * rays[pick])
     same = scene.primitives.instance[nearest] == scene.primitives.instance[hits.index.ravel()[pick]]
     assert same[converged].mean() > 0.97  # the rest: hits exactly on a shared face
@@ -329,7 +334,8 @@ def test_ensure_reuses_matching_and_replaces_stale_datasets(tmp_path, monkeypatc
     ("params", "message"),
     [({"image_size": (63, 48)}, "image_size"), ({"train": -1}, "train=-1"),
      ({"train": 0, "val": 0, "test": 0}, "> 0 frames"),
-     ({"grid_size": 32, "voxel_size": 0.1}, "does not fit"), ({"colour": 3}, "colour")],
+     ({"grid_size": 32, "voxel_size": 0.1}, "does not fit"), ({"colour": 3}, "colour"),
+     ({"seed": -2}, "seed=-2"), ({"image_size": (64, 48, 3)}, "image_size")],
 )
 def test_bad_parameters_are_named(params, message, tmp_path):
     with pytest.raises((ValueError, TypeError), match=message):

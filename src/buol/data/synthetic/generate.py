@@ -70,12 +70,14 @@ class SyntheticParams:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         if self.voxel_size is None:
             object.__setattr__(self, "voxel_size", 7.68 / self.grid_size)
-        width, height = self.image_size
         problems = [f"{name}={n} must be >= 0" for name, n in self.splits.items() if n < 0]
         if sum(self.splits.values()) == 0:
             problems.append("train + val + test must be > 0 frames")
-        if len(self.image_size) != 2 or width < 8 or height < 8 or width % 2 or height % 2:
-            problems.append(f"image_size={self.image_size} must be (W, H), even, >= 8")
+        if self.seed < 0:
+            problems.append(f"seed={self.seed} must be >= 0")
+        size = self.image_size
+        if len(size) != 2 or min(size) < 8 or size[0] % 2 or size[1] % 2:
+            problems.append(f"image_size={size} must be (W, H), both even and >= 8")
         if self.grid_size < 8 or self.frames_per_scene < 1 or self.truncation <= 1:
             problems.append("grid_size >= 8, frames_per_scene >= 1 and truncation > 1 required")
         if problems:

@@ -60,16 +60,16 @@ class Primitives:
         names = [f.name for f in fields(Primitives)]
         return Primitives(**{n: np.concatenate([getattr(p, n) for p in parts]) for n in names})
 
-    def to_local(self, index: int, points: np.ndarray, direction: bool = False) -> np.ndarray:
-        """(..., 3) world points (or directions) -> local coordinates of primitive ``index``."""
+    def to_local(self, index: int, points: np.ndarray) -> np.ndarray:
+        """(..., 3) world points -> local coordinates of primitive ``index``, metres."""
         c, s = np.cos(self.yaw[index]), np.sin(self.yaw[index])
-        rel = points if direction else points - self.centre[index]
+        rel = points - self.centre[index]
         x, y, z = rel[..., 0], rel[..., 1], rel[..., 2]
         return np.stack((c * x - s * z, y, s * x + c * z), axis=-1)
 
-    def corners(self, margin: float = 0.0) -> np.ndarray:
-        """(P, 8, 3) world corners of the local bounding boxes grown by ``margin`` metres."""
-        local = SIGNS * (self.half[:, None, :] + margin)
+    def corners(self) -> np.ndarray:
+        """(P, 8, 3) world corners of the primitives' local bounding boxes."""
+        local = SIGNS * self.half[:, None, :]
         return rotate_yaw(local, self.yaw[:, None]) + self.centre[:, None, :]
 
 
