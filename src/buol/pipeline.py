@@ -59,8 +59,10 @@ def checkpoint_stage(path: str | Path) -> str:
     return stage
 
 
-def _trainer(cfg: DictConfig, stage: str, output_dir: Path, logger) -> L.Trainer:
+def _trainer(cfg: DictConfig, stage: str, output_dir: Path, logger, datamodule) -> L.Trainer:
     budget = _container(cfg.budget[f"stage{stage}"])
+    # The two stages may use different batch sizes (paper: 32 for 2D, 8 for 3D).
+    datamodule.batch_size = budget.pop("batch_size", None) or cfg.data.batch_size
     ckpt = ModelCheckpoint(dirpath=output_dir / f"checkpoints_{stage}", save_last=True)
     return hydra.utils.instantiate(
         cfg.trainer, **budget, callbacks=[ckpt], logger=logger, default_root_dir=str(output_dir)
@@ -108,7 +110,7 @@ def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path:
         cfg.model.stage2d, model_config=model_spec(_container(cfg.model.stage2d.model))
     )
     loggers = _loggers(cfg, "2d")
-    trainer = _trainer(cfg, "2d", output_dir, loggers)
+    trainer = _trainer(cfg, "2d", output_dir, loggers, datamodule)
     resume = cfg.ckpt_path if cfg.ckpt_path and checkpoint_stage(cfg.ckpt_path) == "2d" else None
     trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
     _finish_loggers(loggers)
@@ -127,7 +129,7 @@ def train_3d(cfg: DictConfig, datamodule, output_dir: Path, ckpt_2d: Path) -> di
         expected_model2d=model_spec(_container(cfg.model.stage2d.model)),
     )
     loggers = _loggers(cfg, "3d")
-    trainer = _trainer(cfg, "3d", output_dir, loggers)
+    trainer = _trainer(cfg, "3d", output_dir, loggers, datamodule)
     resume = cfg.ckpt_path if cfg.ckpt_path and checkpoint_stage(cfg.ckpt_path) == "3d" else None
     trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
     trainer.test(module, datamodule=datamodule)

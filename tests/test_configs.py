@@ -1,0 +1,68 @@
+"""Every shipped config composes and its components instantiate (no data, no training)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+
+from buol.lit.variants import VALID_ASSIGNMENTS
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+ABLATION_CONF = Path(__file__).resolve().parents[1] / "ablations" / "conf"
+
+
+def _compose(*overrides: str):
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        return compose("train", overrides=["paths.output_dir=/tmp/buol-cfg", *overrides])
+
+
+@pytest.mark.parametrize("model", sorted(VALID_ASSIGNMENTS))
+def test_variant_components_instantiate(model):
+    cfg = _compose(f"model={model}")
+    stage3d = cfg.model.stage3d
+    lifting = instantiate(stage3d.lifting)
+    net = instantiate(stage3d.model)
+    instantiate(stage3d.loss)
+    instantiate(stage3d.metric)()
+    assert lifting.grid_kwargs["grid_size"] == cfg.data.grid_size == 64
+    assert lifting.assignment in VALID_ASSIGNMENTS[model]
+    assert (stage3d.grouping == "centers3d") == ("center3d" in net.empty)
+
+
+def test_paper_experiment_sets_the_paper_scale():
+    cfg = _compose("experiment=front3d_paper", "data.root=/nonexistent")
+    assert cfg.data.grid_size == 256 and list(cfg.data.image_size) == [320, 240]
+    assert cfg.model.stage2d.model.backbone == "resnet50"
+    assert cfg.budget.stage2d.max_steps == 50000 and cfg.budget.stage2d.batch_size == 32
+    assert list(cfg.model.stage3d.scheduler.milestones) == [32000, 38000]
+    model2d = instantiate(cfg.model.stage2d.model)
+    assert model2d.output_size == (120, 160)
+
+
+def test_ablation_sweep_config_covers_both_tables():
+    search = f"hydra.searchpath=[file://{ABLATION_CONF}]"
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        cfg = compose(
+            "train",
+            overrides=[
+                search,
+                "+sweep=ablation",
+                "+row=td_pd_category",
+                "paths.output_dir=/tmp/buol-cfg",
+            ],
+            return_hydra_config=True,
+        )
+    assert cfg.model.name == "td_pd" and cfg.row_name == "td_pd_category"
+    assert cfg.model.stage3d.lifting.assignment == "category"
+    params = cfg.hydra.sweeper.params
+    assert params.seed == "0,1"
+    assert set(params["+row"].split(",")) == {
+        "td_pd_random",
+        "td_pd_category",
+        "bu_3d",
+        "bu",
+        "buol",
+    }
