@@ -27,9 +27,10 @@ optimized_metric: test/prq
 # Training budget per stage (merged into the trainer config of that stage).
 budget:
   stage2d:
-    max_epochs: 4
+    max_epochs: 3
   stage3d:
     max_epochs: 2
+    check_val_every_n_epoch: 2  # validate once, at the end (PRQ on 200 frames costs ~2 min)
 
 hydra:
   run:
