@@ -78,11 +78,20 @@ def test_dilate_matches_scipy(kernel: int) -> None:
 
 @pytest.mark.parametrize("size", [(8, 8, 8), (9, 6, 7)])
 def test_upsample_at_equals_dense_upsampling(size: tuple[int, int, int]) -> None:
-    coarse = torch.randn(2, 3, *((s + 1) // 2 for s in size), dtype=torch.float64)
-    mask = torch.rand(2, *size, generator=torch.Generator().manual_seed(0)) < 0.3
-    index = mask.nonzero(as_tuple=True)
-    dense = upsample(coarse, size).movedim(1, -1)[index]
-    torch.testing.assert_close(upsample_at(coarse, index, size), dense, rtol=0, atol=1e-12)
+    g = torch.Generator().manual_seed(0)
+    coarse = torch.randn(2, 3, *((s + 1) // 2 for s in size), dtype=torch.float64, generator=g)
+    index = (torch.rand(2, *size, generator=g) < 0.3).nonzero(as_tuple=True)
+    weights = torch.randn(len(index[0]), 3, dtype=torch.float64, generator=g)
+    results = []  # (values, gradient) of the dense path, then of upsample_at
+    for fn in (
+        lambda x: upsample(x, size).movedim(1, -1)[index],
+        lambda x: upsample_at(x, index, size),
+    ):
+        x = coarse.clone().requires_grad_()
+        values = fn(x)
+        (values * weights).sum().backward()
+        results.append((values.detach(), x.grad))
+    torch.testing.assert_close(results[1], results[0], rtol=0, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------- model

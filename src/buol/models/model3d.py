@@ -121,7 +121,7 @@ class Model3D(nn.Module):
         center_head: bool = False,
         stem_channels: int = 16,
         encoder_channels: tuple[int, int, int, int] = (16, 32, 48, 64),
-        decoder_channels: tuple[int, int, int] = (32, 16, 16),
+        decoder_channels: tuple[int, int, int] = (16, 16, 16),
         skip_channels: tuple[int, int, int] = (16, 16, 16),
         aspp_rates: tuple[int, ...] = (1, 2, 3),
         decoder_kernel: int = 3,
