@@ -1,8 +1,12 @@
 """Forward + backward time and peak memory of the 3D model + losses at the CPU default.
 
-Usage: ``OMP_NUM_THREADS=2 python benchmarks/model3d.py [--grid 64] [--batch 4] [--steps 3]``.
-Prints seconds per sample (median over timed steps after one warm-up step), the peak resident
-memory of the process, and the parameter counts of the CPU default and the paper-scale widths.
+Usage: ``OMP_NUM_THREADS=2 python benchmarks/model3d.py [--grid 64] [--batch 4] [--bf16]``.
+Prints seconds per sample (median over timed steps after one warm-up step; wall clock and
+process CPU time), the dense eval pass, the peak resident memory of the process, and the
+parameter counts of the CPU default and the paper-scale widths. On a shared machine the wall
+clock depends on the other processes; the CPU time much less so. With more busy processes than
+cores, two OpenMP threads spin-wait and burn several times the CPU of one thread unless
+``OMP_WAIT_POLICY=PASSIVE`` is set.
 """
 
 from __future__ import annotations
@@ -93,6 +97,7 @@ def main() -> None:
     parser.add_argument("--fusion", default="hadamard", choices=sorted(FUSION_KEYS))
     parser.add_argument("--bf16", action="store_true", help="CPU autocast (Lightning bf16-mixed)")
     args = parser.parse_args()
+    torch.set_flush_denormal(True)  # as buol.pipeline.run does
 
     model = Model3D(fusion=args.fusion)
     loss_fn = Loss3D()
