@@ -204,7 +204,8 @@ def test_batched_update_equals_frame_by_frame_and_functional():
     assert_same(batched, score(frames, "buol"))
     assert_same(batched, panoptic_reconstruction_quality(**batch, protocol="buol"))
     metric.reset()
-    assert math.isnan(metric.compute()["prq"])
+    with pytest.warns(UserWarning, match="before the ``update``"):
+        assert math.isnan(metric.compute()["prq"])  # empty metric: no category, NaN
 
 
 def test_centred_and_no_thickening_departures_match_the_naive_port():
