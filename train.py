@@ -4,10 +4,16 @@ Runs the 2D stage (reused from the cache when a checkpoint trained with the same
 exists), the 3D stage with the 2D model frozen, then the test split, and prints the PRQ table.
 """
 
-import hydra
-from omegaconf import DictConfig
+import os
 
-from buol.pipeline import run
+# Idle OpenMP threads sleep instead of spinning: with loader processes on the same two cores,
+# spinning threads burned ~5x the CPU time of the work itself (measured on the 3D model).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import hydra  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
+
+from buol.pipeline import run  # noqa: E402
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")

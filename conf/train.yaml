@@ -25,12 +25,14 @@ cache_2d: true
 optimized_metric: test/prq
 
 # Training budget per stage (merged into the trainer config of that stage).
+# Default: about 20 minutes on 2 CPU cores for the synthetic benchmark (see README).
 budget:
   stage2d:
     max_epochs: 3
   stage3d:
-    max_epochs: 2
-    check_val_every_n_epoch: 2  # validate once, at the end (PRQ on 200 frames costs ~2 min)
+    max_epochs: 1
+    # The test split is scored after training; a validation PRQ pass would cost another ~1 min.
+    check_val_every_n_epoch: 1000
 
 hydra:
   run:

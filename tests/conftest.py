@@ -9,7 +9,9 @@ import pytest
 import torch
 
 REFERENCE_DATA = Path(
-    os.environ.get("BUOL_REFERENCE_DATA", Path(__file__).resolve().parents[2] / "shared" / "reference-data")
+    os.environ.get(
+        "BUOL_REFERENCE_DATA", Path(__file__).resolve().parents[2] / "shared" / "reference-data"
+    )
 )
 
 # Two cores are shared by data loading and math in CI; one intra-op thread keeps tests predictable.

@@ -5,7 +5,7 @@ _convert_: all
 root: ${paths.data_dir}/synthetic
 dataset: front3d
 batch_size: 8
-num_workers: 2
+num_workers: 1  # one loader process keeps up (~0.05 s per sample) and leaves a core to the model
 image_size: [160, 120]  # (W, H)
 downsample: 2  # 2D outputs and lifting at 80 x 60
 grid_size: 64

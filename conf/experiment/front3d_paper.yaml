@@ -24,6 +24,10 @@ model:
       depth_mff: 16
       depth_head: 128
       depth_mff_project: null
+    loss:
+      depth: 10.0
+      gradient: 10.0
+      normal: 10.0
     optimizer:
       lr: 1.0e-4
   stage3d:

@@ -62,7 +62,7 @@ MATTERPORT = ClassTable(stuff=(WALL, FLOOR, CEILING))
 
 
 def class_table(name: str) -> ClassTable:
-    """The table of a dataset by name: ``"front3d"`` (also the synthetic benchmark) or ``"matterport"``."""
+    """The table of a dataset: ``"front3d"`` (also the synthetic benchmark) or ``"matterport"``."""
     tables = {"front3d": FRONT3D, "synthetic": FRONT3D, "matterport": MATTERPORT}
     if name not in tables:
         raise ValueError(f"unknown class table {name!r}; expected one of {sorted(tables)}")

@@ -106,6 +106,11 @@ def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path:
     if cfg.cache_2d and cached.is_file() and not cfg.trainer.fast_dev_run:
         log.info("reusing cached 2D checkpoint %s", cached)
         return cached
+    if cfg.stage == "3d":
+        raise FileNotFoundError(
+            f"stage=3d needs a 2D checkpoint: none cached at {cached} for this 2D config; "
+            "run stage=2d first or pass ckpt_2d=PATH"
+        )
     module = hydra.utils.instantiate(
         cfg.model.stage2d, model_config=model_spec(_container(cfg.model.stage2d.model))
     )

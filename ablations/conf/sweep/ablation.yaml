@@ -1,11 +1,20 @@
 # @package _global_
 # Both ablation tables of the paper in one multirun: the four variants (Table 4) plus TD-PD with
 # category-sorted channels (Table 5), two seeds each. Every row sees the same data, budget and
-# seeds; the 2D stage is trained once per seed (cache) and shared by every row.
-#   python train.py -m --config-dir ablations/conf +sweep=ablation
+# seeds; the 2D stage is trained once per seed (cache) and shared by every row. Budget chosen so
+# the whole sweep fits about an hour on 2 CPU cores: the default 2D stage (2 epochs over 1000
+# frames, shared with `python train.py`), then per row 600 training frames of the 3D stage
+# (75 batches of 8, one pass) and the first 104 test frames (13 batches).
+#   python -m ablations.run     (= make ablations)
 defaults:
   - override /logger: default
 sweep_name: ablation
+budget:
+  stage3d:
+    max_epochs: 1
+    limit_train_batches: 75
+    limit_test_batches: 13
+    check_val_every_n_epoch: 1000  # no validation pass: the test split is what is reported
 hydra:
   mode: MULTIRUN
   sweeper:

@@ -10,10 +10,21 @@ model:
   image_size: ${data.image_size}
 loss:
   _target_: buol.models.losses2d.Loss2D
+  # Official weights (configs/front.yaml of chtsy/buol) except depth / gradient / normal, 10 there:
+  # trained from scratch for a few hundred CPU steps, the x10 depth terms dominated the shared
+  # backbone and the model predicted no thing pixel at all (measured); experiment=front3d_paper
+  # restores 10.
+  semantic: 1.0
+  center: 200.0
+  offset: 0.01
+  depth: 1.0
+  gradient: 1.0
+  normal: 1.0
+  occupancy: 0.1
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true
-  lr: 1.0e-3
+  lr: 2.0e-3  # short from-scratch CPU schedule; the paper's 1e-4 is in experiment=front3d_paper
 scheduler:
   _target_: torch.optim.lr_scheduler.PolynomialLR
   _partial_: true

@@ -27,5 +27,5 @@ metric:
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true
-  lr: 5.0e-4
+  lr: 1.0e-3  # one short CPU epoch; the paper's 5e-4 schedule is in experiment=front3d_paper
 scheduler: null

@@ -52,7 +52,7 @@ class Intrinsics:
 
     @classmethod
     def from_matrix(cls, matrix: np.ndarray, width: int, height: int) -> Intrinsics:
-        """From a (3, 3) or (4, 4) matrix (Matterport stores 4 x 4) valid at ``width`` x ``height``."""
+        """From a (3, 3) or (4, 4) matrix (Matterport stores 4 x 4) valid at width x height."""
         matrix = np.asarray(matrix, dtype=np.float64)
         if matrix.shape not in {(3, 3), (4, 4)}:
             raise ValueError(f"intrinsic matrix must be 3x3 or 4x4, got shape {matrix.shape}")

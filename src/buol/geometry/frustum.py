@@ -74,7 +74,9 @@ class FrustumGrid:
 
     def __post_init__(self) -> None:
         if not 0 < self.depth_min < self.depth_max:
-            raise ValueError(f"need 0 < depth_min < depth_max, got {self.depth_min}, {self.depth_max}")
+            raise ValueError(
+                f"need 0 < depth_min < depth_max, got {self.depth_min}, {self.depth_max}"
+            )
         if self.num_planes < 1 or self.grid_size < 2 or self.voxel_size <= 0:
             raise ValueError("grid_size, voxel_size and num_planes must be positive")
         if np.any(self.box_size > self.grid_size):
@@ -157,7 +159,7 @@ class FrustumGrid:
     def pixel_to_camera(
         self, uv: torch.Tensor | np.ndarray, depth: torch.Tensor | np.ndarray
     ) -> torch.Tensor:
-        """(..., 2) pixel coordinates (u, v) and (...,) z-depth, metres -> (..., 3) camera points."""
+        """(..., 2) pixel coordinates (u, v) and (...,) z-depth, metres -> (..., 3) camera xyz."""
         uv = torch.as_tensor(uv).to(torch.float64)
         z = torch.as_tensor(depth).to(torch.float64)
         k = self.intrinsics
@@ -229,4 +231,6 @@ def paper_grid(intrinsics: Intrinsics, **overrides) -> FrustumGrid:
 
 def scaled_grid(intrinsics: Intrinsics, grid_size: int, **overrides) -> FrustumGrid:
     """A grid over the same 7.68 m cube with ``grid_size`` voxels per axis (64 -> 12 cm)."""
-    return FrustumGrid(intrinsics=intrinsics, grid_size=grid_size, voxel_size=7.68 / grid_size, **overrides)
+    return FrustumGrid(
+        intrinsics=intrinsics, grid_size=grid_size, voxel_size=7.68 / grid_size, **overrides
+    )

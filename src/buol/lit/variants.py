@@ -16,7 +16,7 @@ VALID_ASSIGNMENTS: dict[str, tuple[str, ...]] = {
 
 
 def check_combination(model: str, assignment: str) -> None:
-    """Raise a ValueError listing the valid combinations unless ``model`` x ``assignment`` is one."""
+    """Raise a ValueError listing the valid combinations unless model x assignment is one."""
     combos = ", ".join(f"model={m} assignment={'|'.join(a)}" for m, a in VALID_ASSIGNMENTS.items())
     if model not in VALID_ASSIGNMENTS:
         raise ValueError(f"unknown model {model!r}; valid combinations: {combos}")
