@@ -39,6 +39,7 @@ model:
       aspp_rates: [3, 6, 9]
       decoder_kernel: 5
       norm: instance
+      semantic_prior: false
     grouping_options:
       surface_threshold: 1.5
     optimizer:

@@ -10,6 +10,7 @@ stage3d:
     mode: instance
     assignment: random
     num_channels: 16
+    lift_semantics: true  # for the 3D semantic prior only, as every variant gets it
   model:
     fusion: instance
     instance_channels: 17  # K + 1: channel 0 is "no instance"

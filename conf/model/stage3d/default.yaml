@@ -12,6 +12,9 @@ model:
   _target_: buol.models.model3d.Model3D
   fusion: hadamard
   region_kernel: 5
+  # Log of the lifted 2D semantics added to the 3D semantic logits (a departure for the short
+  # CPU schedules; experiment=front3d_paper turns it off).
+  semantic_prior: true
 loss:
   _target_: buol.models.losses3d.Loss3D
   mask_kernel: ${..model.region_kernel}

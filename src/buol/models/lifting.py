@@ -59,6 +59,8 @@ class Lifting(nn.Module):
         plane_depth_code: quantise the depth code to planes, (p - plane(d)) * plane_depth / M,
             as the official code does; default the continuous z - d of the design contract.
         cache_size: number of intrinsics whose projection is cached.
+        lift_semantics: also lift the 2D semantic softmax (``semantic``); default True for the
+            occupancy and surface modes, False for the instance mode (saves 0.87 GB at 256^3).
     """
 
     def __init__(
@@ -80,6 +82,7 @@ class Lifting(nn.Module):
         assignment: Literal["semantic", "random", "category"] | None = None,
         plane_depth_code: bool = False,
         cache_size: int = 4,
+        lift_semantics: bool | None = None,
     ) -> None:
         super().__init__()
         if mode not in ("occupancy", "surface", "instance"):
@@ -102,6 +105,8 @@ class Lifting(nn.Module):
         self.layout_classes = tuple(layout_classes)
         self.surface_band, self.num_channels = surface_band, num_channels
         self.plane_depth_code, self.cache_size = plane_depth_code, cache_size
+        # The instance mode lifts semantics only on request (for the 3D model's semantic prior).
+        self.lift_semantics = mode != "instance" if lift_semantics is None else lift_semantics
         self._cache: OrderedDict[tuple, tuple[FrustumGrid, VoxelProjection]] = OrderedDict()
 
     def grid(self, intrinsic: torch.Tensor, width: int, height: int) -> FrustumGrid:
@@ -142,8 +147,8 @@ class Lifting(nn.Module):
         Args:
             depth: (B, 1, h, w) or (B, h, w) float32 predicted depth, metres (detached here).
             intrinsic: (B, 3, 3) or (3, 3) float K at the lifting resolution (h, w).
-            semantic2d: (B, C, h, w) float logits; required by occupancy/surface modes,
-                ignored by the instance mode.
+            semantic2d: (B, C, h, w) float logits; required by occupancy/surface modes and
+                by the instance mode with ``lift_semantics``.
             occupancy2d: (B, M, h, w) float multi-plane occupancy logits; occupancy mode.
             instance2d: (B, h, w) int64 2D instance ids (0 = none); instance mode.
             instance_class: (B, N + 1) int64 category of id i at index i; needed by
@@ -170,7 +175,7 @@ class Lifting(nn.Module):
                     generator) -> dict[str, torch.Tensor]:
         """Per-pixel sources, flattened to (B, ..., h * w)."""
         maps: dict[str, torch.Tensor] = {}
-        if self.mode != "instance":
+        if self.lift_semantics:
             _check_map("semantic2d", semantic2d, b, h, w)
             maps["semantic"] = semantic2d.softmax(1).reshape(b, -1, h * w)
             maps["semantic_index"] = semantic2d.detach().argmax(1)

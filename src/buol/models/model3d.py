@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from buol.classes import NUM_LOGITS
@@ -110,6 +111,11 @@ class Model3D(nn.Module):
         region_kernel: dilation of ``lifted["mask"]`` bounding the outputs; None keeps every
             voxel.
         truncation: TDF truncation in voxels, the geometry value outside the region.
+        semantic_prior: add log of the lifted 2D semantics (average-pooled to the decoder's
+            stride) to the semantic logits, so the network learns a correction of the lifted
+            semantics instead of having to learn to copy them. Not in the paper: the short CPU
+            schedules need it (without it the 3D stage predicted no thing voxel after one
+            epoch, measured); off at paper scale. Ignored when nothing semantic is lifted.
     """
 
     def __init__(
@@ -130,8 +136,10 @@ class Model3D(nn.Module):
         dropout: float = 0.5,
         region_kernel: int | None = 5,
         truncation: float = 3.0,
+        semantic_prior: bool = False,
     ) -> None:
         super().__init__()
+        self.semantic_prior = semantic_prior
         if fusion == "instance" and not instance_channels:
             raise ValueError("fusion='instance' (TD-PD) needs instance_channels = K + 1")
         self.fusion = fusion
@@ -203,6 +211,10 @@ class Model3D(nn.Module):
         for name, decoder in self.decoders.items():
             heads = self.heads[name](decoder(features))
             coarse |= {key: x.float() for key, x in heads.items()}  # bf16 under autocast
+        if self.semantic_prior and "semantic" in lifted:
+            coarse["semantic3d"] = coarse["semantic3d"] + _log_prior(
+                lifted["semantic"], coarse["semantic3d"].shape[2:]
+            )
         if not (dense if dense is not None else not self.training):
             return coarse
         region = None
@@ -250,3 +262,13 @@ class Model3D(nn.Module):
                 got = "missing" if mask is None else f"{tuple(mask.shape)} {mask.dtype}"
                 raise ValueError(f"lifted['mask'] must be bool {shape}, got {got}")
         return lifted[keys[0]].shape[2:]
+
+
+def _log_prior(semantic: Tensor, size: torch.Size) -> Tensor:
+    """(B, C, G, G, G) lifted probabilities -> (B, C, *size) log-probabilities, floor 1e-3.
+
+    Voxels outside the lifted region hold zeros, i.e. the same constant for every class, which
+    leaves the softmax unchanged there.
+    """
+    pooled = F.adaptive_avg_pool3d(semantic.float(), tuple(size))
+    return torch.log(pooled.clamp_min(1e-3))
