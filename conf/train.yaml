@@ -39,9 +39,6 @@ hydra:
     dir: ${paths.log_dir}/runs/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: ${paths.log_dir}/multiruns/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${model.name}_${hydra.job.override_dirname}
+    subdir: ${hydra.job.num}_${oc.select:row_name,${model.name}}_seed${seed}
   job:
     chdir: false
-    config:
-      override_dirname:
-        exclude_keys: [seed, model, paths.log_dir]
