@@ -20,6 +20,14 @@ def total_loss(losses: Mapping[str, Tensor]) -> Tensor:
     return torch.stack([value for value in losses.values()]).sum()
 
 
+def log_training_loss(module, losses: Mapping[str, Tensor], batch_size: int) -> Tensor:
+    """Log every named loss as ``train/<name>`` plus their sum ``train/loss``; return the sum."""
+    loss = total_loss(losses)
+    module.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=batch_size)
+    module.log("train/loss", loss.detach(), prog_bar=True, batch_size=batch_size)
+    return loss
+
+
 def build_optimizers(
     parameters,
     optimizer: Callable[..., torch.optim.Optimizer],

@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 from torchmetrics import MeanMetric
 
-from buol.lit.common import build_optimizers, total_loss
+from buol.lit.common import build_optimizers, log_training_loss, total_loss
 
 STAGE_KEY = "buol_stage"
 
@@ -51,12 +51,7 @@ class Stage2D(L.LightningModule):
         return self.loss(outputs, batch), outputs
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
-        losses, _ = self.model_step(batch)
-        loss = total_loss(losses)
-        bs = batch["image"].shape[0]
-        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=bs)
-        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
-        return loss
+        return log_training_loss(self, self.model_step(batch)[0], batch["image"].shape[0])
 
     def _eval_step(self, batch: dict, prefix: str, loss_metric: MeanMetric) -> None:
         losses, outputs = self.model_step(batch)

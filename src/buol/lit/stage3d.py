@@ -10,7 +10,7 @@ import torch
 from torch import Tensor, nn
 
 from buol.classes import class_table as get_class_table
-from buol.lit.common import build_optimizers, total_loss
+from buol.lit.common import build_optimizers, log_training_loss, total_loss
 from buol.lit.frozen2d import build_frozen, load_model2d
 from buol.lit.stage2d import STAGE_KEY
 from buol.lit.visual import front_view, log_category_chart, log_samples
@@ -140,12 +140,7 @@ class Stage3D(L.LightningModule):
         return losses, {"out2d": out2d, "pan2d": pan2d, "lifted": lifted, "out3d": out3d}
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
-        losses, _ = self.model_step(batch)
-        loss = total_loss(losses)
-        bs = batch["image"].shape[0]
-        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, batch_size=bs)
-        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
-        return loss
+        return log_training_loss(self, self.model_step(batch)[0], batch["image"].shape[0])
 
     # ------------------------------------------------------------------ evaluation
     def predict_panoptic(self, batch: dict, outputs: dict) -> list[dict[str, Tensor]]:
