@@ -62,7 +62,8 @@ def summary_table(
     head = [first] + [
         f"{m.upper().replace('_TH', '_th').replace('_ST', '_st')} ours | paper" for m in metrics
     ]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    header = "| " + " | ".join(head) + " |"
+    lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for row in rows:
         label = (
             paper.ROWS[row]["label"]
@@ -80,7 +81,8 @@ def summary_table(
 def category_table(runs: dict) -> list[str]:
     rows = [r for r in paper.ROWS if r in runs]
     head = ["category"] + [f"{paper.ROWS[r]['label']} ours | paper" for r in rows]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    header = "| " + " | ".join(head) + " |"
+    lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for c in paper.CATEGORIES:
         cells = [
             f"{_cell(stats(runs[r], f'prq/{c}'))} | {_paper(paper.PER_CATEGORY.get(r, {}).get(c))}"
@@ -225,6 +227,13 @@ def render(sweep: Path, out: Path) -> str:
     write_csvs(runs, out)
     plot(runs, out)
     return markdown
+
+
+def _shown(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
 
 
 def latest_sweep(root: Path) -> Path:
