@@ -5,6 +5,7 @@ Kept out of ``train.py`` so that tests and sweeps can call :func:`run` with a co
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -44,6 +45,7 @@ def stage2d_key(cfg: DictConfig) -> str:
     return hashlib.sha1(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+@functools.lru_cache(maxsize=8)  # train_2d and train_3d both ask about ckpt_path
 def checkpoint_stage(path: str | Path) -> str:
     """Which stage ('2d' or '3d') wrote a Lightning checkpoint; clear error if neither."""
     path = Path(path)
