@@ -82,6 +82,20 @@ def test_sample_equals_build_sample_of_the_written_frame(root):
             torch.testing.assert_close(sample[key], value, msg=key)
 
 
+def test_2d_stage_samples_are_the_2d_part_of_the_full_sample(root):
+    full = FrameDataset(root, "val", **SCALE)[0]
+    dm = BuolDataModule(str(root), **SCALE)
+    dm.setup("fit")
+    dm.volumes = False
+    flat = next(iter(dm.val_dataloader()))
+    assert "semantic3d" not in flat and "frustum_mask" not in flat
+    assert set(flat) < set(full)
+    for key in set(flat) - {"frame"}:
+        torch.testing.assert_close(flat[key][0], full[key], msg=key)
+    dm.volumes = True
+    assert "semantic3d" in next(iter(dm.val_dataloader()))
+
+
 def test_grid_property_and_class_table(root):
     dm = BuolDataModule(str(root), **SCALE)
     grid = dm.grid

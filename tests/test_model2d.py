@@ -295,3 +295,28 @@ def test_loss_weights_ignore_and_bad_input() -> None:
         Loss2D()(bad, batch)
     with pytest.raises(ValueError, match=">= 0"):
         Loss2D(center=-1.0)
+
+
+def test_semantic_top_k_is_the_mean_of_the_hardest_weighted_pixels() -> None:
+    torch.manual_seed(6)
+    b, c, h, w = 2, 4, 5, 6
+    batch = _random_batch(b, h, w, 3, classes=c)
+    batch["semantic2d"][0, 0, :3] = 255  # ignored pixels never count as hard
+    logits = torch.randn(b, c, h, w)
+    loss = Loss2D(semantic_top_k=0.25, center=0, offset=0, depth=0, gradient=0, normal=0,
+                  occupancy=0)
+    got = loss({"semantic2d": logits}, batch)["loss_semantic2d"].item()
+    values = []  # naive: every pixel's weighted CE, sorted, the top quarter averaged
+    for i in range(b):
+        for y in range(h):
+            for x in range(w):
+                t = int(batch["semantic2d"][i, y, x])
+                if t == 255:
+                    values.append(0.0)
+                    continue
+                ce = -torch.log_softmax(logits[i, :, y, x], 0)[t].item()
+                values.append(ce * batch["semantic_weight2d"][i, y, x].item())
+    k = int(0.25 * len(values))
+    assert got == pytest.approx(sum(sorted(values)[-k:]) / k, rel=1e-5)
+    with pytest.raises(ValueError, match="semantic_top_k"):
+        Loss2D(semantic_top_k=0.0)

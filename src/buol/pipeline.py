@@ -119,7 +119,11 @@ def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path:
     loggers = _loggers(cfg, "2d")
     trainer = _trainer(cfg, "2d", output_dir, loggers, datamodule)
     resume = cfg.ckpt_path if cfg.ckpt_path and checkpoint_stage(cfg.ckpt_path) == "2d" else None
-    trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
+    datamodule.volumes = False  # the 2D stage never reads the 3D targets
+    try:
+        trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
+    finally:
+        datamodule.volumes = True
     _finish_loggers(loggers)
     final = output_dir / "model2d.ckpt"
     trainer.save_checkpoint(final)

@@ -80,6 +80,8 @@ class BuolDataModule(L.LightningDataModule):
                 raise ValueError(f"limit_frames has unknown splits {sorted(unknown)}")
             self.limit_frames = {s: limit_frames.get(s) for s in SPLITS}
         self.datasets: dict[str, FrameDataset] = {}
+        # False while the 2D stage trains: samples without the 3D targets (see build_sample).
+        self.volumes = True
 
     @property
     def class_table(self) -> ClassTable:
@@ -124,6 +126,7 @@ class BuolDataModule(L.LightningDataModule):
     def _loader(self, split: str, shuffle: bool) -> DataLoader:
         if split not in self.datasets:
             self.setup({"train": "fit", "val": "validate"}.get(split, "test"))
+        self.datasets[split].volumes = self.volumes
         return DataLoader(
             self.datasets[split], batch_size=self.batch_size, shuffle=shuffle,
             num_workers=self.num_workers, persistent_workers=self.num_workers > 0,

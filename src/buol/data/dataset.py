@@ -47,6 +47,8 @@ class FrameDataset(Dataset):
             camera at the lifting size (image / ``targets.downsample``).
         targets: target options (``TargetOptions``; its ``class_table`` is set from ``dataset``).
         limit_frames: keep only the first frames of the split (file order), or None for all.
+        volumes: build the 3D targets too (False: the 2D stage's samples, see ``build_sample``);
+            an attribute, so a DataModule can switch it between stages.
     """
 
     def __init__(
@@ -65,7 +67,9 @@ class FrameDataset(Dataset):
         truncation: float = 3.0,
         targets: TargetOptions | None = None,
         limit_frames: int | None = None,
+        volumes: bool = True,
     ) -> None:
+        self.volumes = volumes
         if dataset not in DATASETS:
             raise ValueError(f"unknown dataset {dataset!r}; expected one of {DATASETS}")
         self.root, self.split, self.dataset = Path(root), split, dataset
@@ -115,4 +119,6 @@ class FrameDataset(Dataset):
         if frame.frustum_mask is None and self._mask is None:
             self._mask = dataset_frustum_mask(self.root, grid)  # once per worker
         mask = None if frame.frustum_mask is not None else self._mask
-        return build_sample(frame, grid, dataset_mask=mask, **vars(self.targets))
+        return build_sample(
+            frame, grid, dataset_mask=mask, volumes=self.volumes, **vars(self.targets)
+        )

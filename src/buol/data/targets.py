@@ -140,6 +140,7 @@ def build_sample(
     grid: FrustumGrid,
     *,
     dataset_mask: np.ndarray | torch.Tensor | None = None,
+    volumes: bool = True,
     **options,
 ) -> dict[str, torch.Tensor | str]:
     """All training targets of one frame (keys, shapes and dtypes of ``docs/design.md``).
@@ -149,6 +150,8 @@ def build_sample(
         grid: frustum grid with intrinsics at the lifting size (image / ``downsample``) and the
             frame's grid size.
         dataset_mask: (G, G, G) bool dataset-wide frustum mask, used when the frame has none.
+        volumes: also build the 3D targets; False gives only what the 2D stage trains on (the
+            2D targets, ``occupancy2d`` and its weight), half the time and 1/8 of the bytes.
         **options: fields of ``TargetOptions``.
 
     Returns:
@@ -187,14 +190,23 @@ def build_sample(
         small_weight=opts.small_instance_weight, void_center_weight=opts.void_center_weight,
         things=things,
     )
-    sample |= _targets_3d(frame, grid, kept, centers, sample["depth"], dataset_mask, opts)
+    df = _tensor(frame.geometry).float()
+    occupied = df < grid.truncation
+    mask = frame.frustum_mask if frame.frustum_mask is not None else dataset_mask
+    frustum = grid.frustum_mask()
+    if mask is not None:
+        frustum = frustum & torch.as_tensor(mask, dtype=torch.bool)
+    sample["occupancy2d"], sample["occupancy2d_weight"] = multiplane_occupancy(
+        occupied, frustum, sample["depth"], grid, margin=opts.occupancy_margin
+    )
+    if volumes:
+        sample |= _targets_3d(frame, grid, kept, centers, df, occupied, opts)
+        sample["frustum_mask"] = frustum
     sample["frame"] = frame.frame
     return sample
 
 
-def _targets_3d(frame, grid, kept, centers, depth, dataset_mask, opts) -> dict:
-    df = _tensor(frame.geometry).float()
-    occupied = df < grid.truncation
+def _targets_3d(frame, grid, kept, centers, df, occupied, opts) -> dict:
     semantic3d = _tensor(frame.semantic3d).long()
     instance3d = renumber(kept.ids, _tensor(frame.instance3d).long())
     categories = instance_categories(semantic3d, instance3d, torch.from_numpy(kept.classes2d))
@@ -204,18 +216,9 @@ def _targets_3d(frame, grid, kept, centers, depth, dataset_mask, opts) -> dict:
     radius = grid.truncation + 1 if opts.band_radius is None else opts.band_radius
     members = instance_band(instance3d, semantic3d > 0, occupied, radius=radius)
     sigma3d = opts.center3d_sigma * grid.grid_size / REFERENCE_GRID
-    mask = frame.frustum_mask if frame.frustum_mask is not None else dataset_mask
-    frustum = grid.frustum_mask()
-    if mask is not None:
-        frustum = frustum & torch.as_tensor(mask, dtype=torch.bool)
-    occupancy2d, occupancy2d_weight = multiplane_occupancy(
-        occupied, frustum, depth, grid, margin=opts.occupancy_margin
-    )
     instance_class = torch.zeros(opts.instance_slots, dtype=torch.int64)
     instance_class[1 : len(categories) + 1] = categories
     return {
-        "occupancy2d": occupancy2d,
-        "occupancy2d_weight": occupancy2d_weight,
         "geometry": df.clamp(0.0, grid.truncation),
         "occupancy3d": occupied,
         "semantic3d": semantic3d,
@@ -223,5 +226,4 @@ def _targets_3d(frame, grid, kept, centers, depth, dataset_mask, opts) -> dict:
         "weighting3d": _tensor(frame.weighting).float(),
         **instance_targets_3d(members, centers, grid, sigma=sigma3d),
         "instance_class": instance_class,
-        "frustum_mask": frustum,
     }

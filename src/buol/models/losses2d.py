@@ -62,7 +62,9 @@ class Loss2D(nn.Module):
     Terms, with (B, h, w) targets from ``buol.data`` (docs/design.md):
 
     - ``loss_semantic2d``: cross-entropy, per-pixel ``semantic_weight2d``, normalised by the sum
-      of weights; pixels labelled ``ignore_index`` are skipped.
+      of weights; pixels labelled ``ignore_index`` are skipped. With ``semantic_top_k < 1``:
+      Panoptic-DeepLab's hard-pixel mining instead, the mean of the largest weighted per-pixel
+      losses, that fraction of the batch's pixels (a departure from BUOL's code).
     - ``loss_center2d``: squared error on ``center_weight2d`` pixels, normalised by their weight.
     - ``loss_offset2d``: L1 of (dy, dx), summed over both, on ``offset_weight2d`` pixels.
     - ``loss_depth``: mean of log(|d - d*| + 0.5) + log 2 on valid pixels (d* > 0).
@@ -76,6 +78,7 @@ class Loss2D(nn.Module):
     Args:
         semantic, center, offset, depth, gradient, normal, occupancy: term weights.
         ignore_index: semantic label without loss.
+        semantic_top_k: fraction of pixels kept by hard-pixel mining; 1 = off (official).
     """
 
     def __init__(
@@ -89,8 +92,12 @@ class Loss2D(nn.Module):
         normal: float = 10.0,
         occupancy: float = 0.1,
         ignore_index: int = 255,
+        semantic_top_k: float = 1.0,
     ) -> None:
         super().__init__()
+        if not 0 < semantic_top_k <= 1:
+            raise ValueError(f"Loss2D semantic_top_k must be in (0, 1], got {semantic_top_k}")
+        self.semantic_top_k = semantic_top_k
         self.weights = {
             "semantic2d": semantic,
             "center2d": center,
@@ -154,7 +161,12 @@ class Loss2D(nn.Module):
         target = _check(batch, "semantic2d", (b, h, w), "batch")
         weight = _check(batch, "semantic_weight2d", (b, h, w), "batch")
         ce = F.cross_entropy(logits, target, ignore_index=self.ignore_index, reduction="none")
-        return _weighted_mean(ce, weight * (target != self.ignore_index))
+        weight = weight * (target != self.ignore_index)
+        if self.semantic_top_k == 1:
+            return _weighted_mean(ce, weight)
+        # Ignored pixels weigh 0, so they are picked only when fewer pixels than k have loss.
+        k = max(1, int(self.semantic_top_k * ce.numel()))
+        return (ce * weight).flatten().topk(k, sorted=False).values.mean()
 
     @staticmethod
     def _depth_terms(
