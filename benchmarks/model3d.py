@@ -1,6 +1,7 @@
 """Forward + backward time and peak memory of the 3D model + losses at the CPU default.
 
-Usage: ``OMP_NUM_THREADS=2 python benchmarks/model3d.py [--grid 64] [--batch 4] [--bf16]``.
+Usage: ``OMP_NUM_THREADS=2 python benchmarks/model3d.py [--grid 64] [--batch 4] [--bf16]
+[--ncdhw]`` (``--ncdhw``: the default memory layout instead of ``channels_last_3d``).
 Prints seconds per sample (median over timed steps after one warm-up step; wall clock and
 process CPU time), the dense eval pass, the peak resident memory of the process, and the
 parameter counts of the CPU default and the paper-scale widths. On a shared machine the wall
@@ -96,10 +97,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--fusion", default="hadamard", choices=sorted(FUSION_KEYS))
     parser.add_argument("--bf16", action="store_true", help="CPU autocast (Lightning bf16-mixed)")
+    parser.add_argument("--ncdhw", action="store_true", help="Model3D(channels_last=False)")
     args = parser.parse_args()
     torch.set_flush_denormal(True)  # as buol.pipeline.run does
 
-    model = Model3D(fusion=args.fusion)
+    model = Model3D(fusion=args.fusion, channels_last=not args.ncdhw)
     loss_fn = Loss3D()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
     lifted, targets = synthetic_sample(args.batch, args.grid, args.fusion)
@@ -126,6 +128,7 @@ def main() -> None:
     med = statistics.median
     print(
         f"grid {args.grid}^3, batch {args.batch}, fusion {args.fusion}, bf16 {args.bf16}, "
+        f"channels_last {not args.ncdhw}, "
         f"threads {torch.get_num_threads()}, load average {os.getloadavg()[0]:.1f}\n"
         f"train forward+backward+step: {med(train_wall) / args.batch:.3f} s/sample wall, "
         f"{med(train_cpu) / args.batch:.3f} s/sample CPU (medians of {args.steps} steps; "

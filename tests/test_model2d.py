@@ -10,6 +10,7 @@ import torchvision
 
 from buol.models import Loss2D, Model2D
 from buol.models.losses2d import depth_gradients
+from buol.models.oracle2d import oracle_outputs
 
 TINY = {  # a still smaller model than the CPU default, for the gradient tests
     "semantic_aspp": 16,
@@ -320,3 +321,18 @@ def test_semantic_top_k_is_the_mean_of_the_hardest_weighted_pixels() -> None:
     assert got == pytest.approx(sum(sorted(values)[-k:]) / k, rel=1e-5)
     with pytest.raises(ValueError, match="semantic_top_k"):
         Loss2D(semantic_top_k=0.0)
+
+
+def test_oracle_outputs_reproduce_the_targets_and_have_near_zero_loss() -> None:
+    batch = _random_batch(2, 6, 7, 4)
+    batch["semantic2d"][0, 0, 0] = 255
+    out = oracle_outputs(batch, num_classes=13)
+    expected = batch["semantic2d"].masked_fill(batch["semantic2d"] == 255, 0)
+    assert torch.equal(out["semantic2d"].argmax(1), expected)
+    assert torch.equal(out["occupancy2d"] > 0, batch["occupancy2d"] > 0.5)
+    assert torch.equal(out["depth"][:, 0], batch["depth"])
+    losses = Loss2D(depth=0, gradient=0, normal=0)(out, batch)
+    assert losses["loss_semantic2d"] < 1e-6 and losses["loss_center2d"] == 0
+    assert losses["loss_offset2d"] == 0 and losses["loss_occupancy2d"] < 1e-3
+    with pytest.raises(ValueError, match="num_classes=4"):
+        oracle_outputs(batch, num_classes=4)

@@ -130,3 +130,12 @@ def test_2d_stage_is_reused_from_the_cache(tmp_path, data_root):
     run(second)
     assert cached[0].stat().st_mtime_ns == mtime  # reused, not retrained
     assert not (tmp_path / "two" / "run" / "model2d.ckpt").exists()
+
+
+def test_oracle_2d_runs_the_3d_stage_on_ground_truth_2d(tmp_path, data_root):
+    cfg = tiny_config(
+        tmp_path, data_root, "model.stage3d.oracle2d=true", "trainer.fast_dev_run=true"
+    )
+    run(cfg)
+    metrics = json.loads((tmp_path / "run" / "test_metrics.json").read_text())
+    assert 0.0 <= metrics["test/prq"] <= 100.0

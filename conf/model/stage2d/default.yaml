@@ -1,6 +1,7 @@
 # The 2D stage: one 2D model shared by every variant (semantics, centers, offsets, depth,
 # multi-plane occupancy), trained once per seed and reused from the cache.
 _target_: buol.lit.Stage2D
+dataset: ${data.dataset}
 model:
   _target_: buol.models.model2d.Model2D
   backbone: resnet18

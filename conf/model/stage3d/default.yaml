@@ -19,6 +19,9 @@ loss:
   _target_: buol.models.losses3d.Loss3D
   mask_kernel: ${..model.region_kernel}
 grouping: centers2d
+# Lift the ground-truth 2D targets instead of the 2D model's predictions: the 3D stage's upper
+# bound (README, "Where the PRQ is lost").
+oracle2d: false
 grouping_options:
   surface_threshold: 1.5
   fill_radius: 3

@@ -9,7 +9,10 @@ import lightning as L
 import torch
 from torch import Tensor, nn
 from torchmetrics import MeanMetric
+from torchmetrics.classification import MulticlassJaccardIndex
 
+from buol.classes import NUM_LOGITS
+from buol.classes import class_table as get_class_table
 from buol.lit.common import build_optimizers, log_training_loss, total_loss
 
 STAGE_KEY = "buol_stage"
@@ -26,6 +29,8 @@ class Stage2D(L.LightningModule):
         model_config: the spec the 2D model was built from (``buol.lit.frozen2d.model_spec``);
             stored in the checkpoint so the 3D stage can rebuild the frozen 2D model from the
             checkpoint alone.
+        dataset: class table of the per-category IoUs (``val/iou/<name>``, ``val/miou`` over
+            the table's categories, ``val/miou_th`` over its things).
     """
 
     def __init__(
@@ -35,6 +40,7 @@ class Stage2D(L.LightningModule):
         optimizer: Callable[..., torch.optim.Optimizer],
         scheduler: Callable[..., Any] | None = None,
         model_config: dict | None = None,
+        dataset: str = "front3d",
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["model", "loss", "optimizer", "scheduler"])
@@ -42,6 +48,8 @@ class Stage2D(L.LightningModule):
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
         self.val_loss, self.test_loss = MeanMetric(), MeanMetric()
         self.val_depth_abs, self.val_semantic_acc = MeanMetric(), MeanMetric()
+        self.classes = get_class_table(dataset)
+        self.val_iou = MulticlassJaccardIndex(NUM_LOGITS, average="none", ignore_index=255)
 
     def forward(self, image: Tensor) -> dict[str, Tensor]:
         return self.model(image)
@@ -64,6 +72,7 @@ class Stage2D(L.LightningModule):
         labelled = batch["semantic2d"] > 0
         if labelled.any():
             self.val_semantic_acc.update((pred == batch["semantic2d"])[labelled].float().mean())
+        self.val_iou.update(pred, batch["semantic2d"])
         self.log(f"{prefix}/loss", loss_metric, prog_bar=True, batch_size=gt.shape[0])
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
@@ -78,8 +87,15 @@ class Stage2D(L.LightningModule):
             self.log(f"{prefix}/depth_abs_m", self.val_depth_abs.compute())
         if self.val_semantic_acc.update_count:
             self.log(f"{prefix}/semantic_acc", self.val_semantic_acc.compute())
+        if self.val_iou.update_count:
+            iou = 100 * self.val_iou.compute()
+            per_class = {c: iou[c] for c in self.classes.categories}
+            self.log_dict({f"{prefix}/iou/{self.classes.name(c)}": v for c, v in per_class.items()})
+            self.log(f"{prefix}/miou", torch.stack(list(per_class.values())).mean())
+            self.log(f"{prefix}/miou_th", iou[list(self.classes.things)].mean(), prog_bar=True)
         self.val_depth_abs.reset()
         self.val_semantic_acc.reset()
+        self.val_iou.reset()
 
     def on_validation_epoch_end(self) -> None:
         self._log_quality("val")

@@ -9,6 +9,7 @@ import lightning as L
 import torch
 from torch import Tensor, nn
 
+from buol.classes import NUM_LOGITS
 from buol.classes import class_table as get_class_table
 from buol.lit.common import build_optimizers, log_training_loss, total_loss
 from buol.lit.frozen2d import build_frozen, load_model2d
@@ -18,6 +19,7 @@ from buol.models.grouping2d import panoptic2d
 from buol.models.grouping3d import scaled_min_segment_voxels
 from buol.models.grouping3d_merge import panoptic_from_outputs
 from buol.models.instance_channels import instance_channel_targets
+from buol.models.oracle2d import oracle_outputs
 
 Grouping = Literal["centers2d", "centers3d", "channels"]
 
@@ -38,6 +40,8 @@ class Stage3D(L.LightningModule):
         grouping_options: keyword arguments of ``buol.models.grouping3d.panoptic3d``.
         dataset: class table name (``"front3d"`` or ``"matterport"``).
         num_samples: sample predictions logged to wandb per evaluation.
+        oracle2d: lift the ground-truth 2D targets instead of the 2D model's predictions
+            (``buol.models.oracle2d``): the 3D stage's upper bound, a diagnostic.
         model2d_config: filled in automatically; stored so the checkpoint is self-contained.
     """
 
@@ -56,6 +60,7 @@ class Stage3D(L.LightningModule):
         dataset: str = "front3d",
         num_samples: int = 4,
         model2d_config: dict | None = None,
+        oracle2d: bool = False,
         **_: Any,
     ) -> None:
         super().__init__()
@@ -81,6 +86,7 @@ class Stage3D(L.LightningModule):
         self.classes = get_class_table(dataset)
         self.val_prq, self.test_prq = metric(), metric()
         self.num_samples = num_samples
+        self.oracle2d = oracle2d
         self._samples: list = []
 
     # ------------------------------------------------------------------ forward
@@ -114,7 +120,10 @@ class Stage3D(L.LightningModule):
 
     def model_step(self, batch: dict) -> tuple[dict[str, Tensor], dict[str, Any]]:
         with torch.no_grad():
-            out2d = self.model2d(batch["image"])
+            if self.oracle2d:
+                out2d = oracle_outputs(batch, num_classes=NUM_LOGITS)
+            else:
+                out2d = self.model2d(batch["image"])
         pan2d = self._panoptic2d(out2d) if self.needs_panoptic2d else None
         extra = {}
         if self.lifting.mode == "instance":

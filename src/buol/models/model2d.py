@@ -63,6 +63,8 @@ class Model2D(nn.Module):
         depth_mff: width of each of the four MFF up-projections.
         depth_head: width of the depth and occupancy R heads.
         depth_mff_project: 1x1 reduction of the backbone levels before MFF (None = official).
+        channels_last: run the convolutions in NHWC layout (a training step is ~1.5x faster on
+            CPU, ``benchmarks/model2d.py``); outputs are in the default layout either way.
     """
 
     def __init__(
@@ -86,6 +88,7 @@ class Model2D(nn.Module):
         depth_mff: int = 4,
         depth_head: int = 8,
         depth_mff_project: int | None = 8,
+        channels_last: bool = True,
     ) -> None:
         super().__init__()
         width, height = image_size
@@ -122,6 +125,8 @@ class Model2D(nn.Module):
         )
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), False)
+        self.layout = torch.channels_last if channels_last else torch.contiguous_format
+        self.to(memory_format=self.layout)
 
     @property
     def output_size(self) -> tuple[int, int]:
@@ -149,6 +154,7 @@ class Model2D(nn.Module):
             )
         if not image.is_floating_point():
             raise ValueError(f"image: expected a float tensor in [0, 1], got {image.dtype}")
+        image = image.contiguous(memory_format=self.layout)
         features = self.backbone((image - self.mean) / self.std)
         size = self.output_size
         outputs = {**self.semantic(features), **self.instance(features)}
@@ -157,4 +163,5 @@ class Model2D(nn.Module):
             x = F.interpolate(x, size=size, mode="bilinear", align_corners=False)
             # Offsets are pixel displacements: they grow with the resolution.
             outputs[name] = x * scale if name == "offset2d" else x
-        return {**outputs, **self.depth(features, size)}
+        outputs |= self.depth(features, size)
+        return {name: x.contiguous() for name, x in outputs.items()}

@@ -116,6 +116,8 @@ class Model3D(nn.Module):
             semantics instead of having to learn to copy them. Not in the paper: the short CPU
             schedules need it (without it the 3D stage predicted no thing voxel after one
             epoch, measured); off at paper scale. Ignored when nothing semantic is lifted.
+        channels_last: run the convolutions in NDHWC layout (a training step is ~1.2x faster
+            on CPU, ``benchmarks/model3d.py``); outputs are in the default layout either way.
     """
 
     def __init__(
@@ -137,6 +139,7 @@ class Model3D(nn.Module):
         region_kernel: int | None = 5,
         truncation: float = 3.0,
         semantic_prior: bool = False,
+        channels_last: bool = True,
     ) -> None:
         super().__init__()
         self.semantic_prior = semantic_prior
@@ -185,6 +188,8 @@ class Model3D(nn.Module):
             "occupancy3d": -1.0,
             "geometry": truncation,
         }
+        self.layout = torch.channels_last_3d if channels_last else torch.contiguous_format
+        self.to(memory_format=self.layout)
 
     def forward(self, lifted: dict[str, Tensor], *, dense: bool | None = None) -> dict[str, Tensor]:
         """Predict the 3D outputs from the lifted features.
@@ -206,11 +211,16 @@ class Model3D(nn.Module):
             ``instance_channels`` ``instance3d`` (B, K + 1, G, G, G) logits. All float32.
         """
         size = self._check(lifted)
-        features = self.encoder(self.stem(lifted))
+        inputs = {
+            key: x.contiguous(memory_format=self.layout) if x.dim() == 5 else x
+            for key, x in lifted.items()
+        }
+        features = self.encoder(self.stem(inputs))
         coarse = {}
         for name, decoder in self.decoders.items():
             heads = self.heads[name](decoder(features))
-            coarse |= {key: x.float() for key, x in heads.items()}  # bf16 under autocast
+            # float32 (bf16 under autocast) in the default layout for the losses and grouping
+            coarse |= {key: x.float().contiguous() for key, x in heads.items()}
         if self.semantic_prior and "semantic" in lifted:
             coarse["semantic3d"] = coarse["semantic3d"] + _log_prior(
                 lifted["semantic"], coarse["semantic3d"].shape[2:]
