@@ -25,10 +25,14 @@ cache_2d: true
 optimized_metric: test/prq
 
 # Training budget per stage (merged into the trainer config of that stage).
-# Default: about 20 minutes on 2 CPU cores for the synthetic benchmark (see README).
+# Default: about 15 minutes on 2 CPU cores for the synthetic benchmark (see README). The 2D
+# model learns from scratch: its thing categories only appear after ~4 epochs (thing IoU 1 %
+# after 3 epochs, 12 % after 8, measured), so most of the budget goes to the 2D stage, which
+# is cached and paid once per seed.
 budget:
   stage2d:
-    max_epochs: 3
+    max_epochs: 8
+    check_val_every_n_epoch: 2
   stage3d:
     max_epochs: 1
     # The test split is scored after training; a validation PRQ pass would cost another ~1 min.

@@ -2,9 +2,10 @@
 # Both ablation tables of the paper in one multirun: the four variants (Table 4) plus TD-PD with
 # category-sorted channels (Table 5), two seeds each. Every row sees the same data, budget and
 # seeds; the 2D stage is trained once per seed (cache) and shared by every row. Budget chosen so
-# the whole sweep fits about an hour on 2 CPU cores: the default 2D stage (2 epochs over 1000
-# frames, shared with `python train.py`), then per row 600 training frames of the 3D stage
-# (75 batches of 8, one pass) and the first 104 test frames (13 batches).
+# the whole sweep fits about an hour on 2 CPU cores: the default 2D stage (8 epochs over 1000
+# frames, shared with `python train.py`, so seed 0 is reused from its cache), then per row 600
+# training frames of the 3D stage (75 batches of 8, one pass) and the first 104 test frames
+# (13 batches).
 #   python -m ablations.run     (= make ablations)
 defaults:
   - override /logger: default
