@@ -113,8 +113,9 @@ def _frame_rows(
             seen[c] += 1
         device = side.member.device
         coords.append(side.coords)
-        group.append(side.classes[side.member])
-        member.append(torch.tensor(local, dtype=torch.long, device=device)[side.member])
+        group.append(side.classes.index_select(0, side.member))
+        local = torch.tensor(local, dtype=torch.long, device=device)
+        member.append(local.index_select(0, side.member))
     overlaps = thickened_overlaps(
         torch.cat(coords, dim=1),
         torch.cat(group),

@@ -125,8 +125,8 @@ def _placements(
     step = stride * tile
     limit = torch.tensor(blocks, device=coords.device)[:, None] - 1
     # In-place arithmetic: each fresh (3, N) temporary costs more in page faults than in math.
-    first = coords.neg().add_(lo + span - 1).floor_divide_(step).neg_().clamp_(min=0)
-    more = (coords - lo).floor_divide_(step)  # last block per axis, then blocks beyond the first
+    first = _floor_div_(coords.neg().add_(lo + span - 1), step).neg_().clamp_(min=0)
+    more = _floor_div_(coords - lo, step)  # last block per axis, then blocks beyond the first
     torch.minimum(more, limit, out=more).sub_(first)
     local = (coords - lo).add_(first, alpha=-step)
     key0 = (first[0] * blocks[1]).add_(first[1]).mul_(blocks[2]).add_(first[2]).add_(key_base)
@@ -148,6 +148,14 @@ def _placements(
             (key0.index_select(0, vox) + dkey, position0.index_select(0, vox) - dpos, vox)
         )
     return chunks
+
+
+def _floor_div_(x: torch.Tensor, divisor: int) -> torch.Tensor:
+    """In-place floor division of an int64 tensor; an arithmetic shift for powers of two (the
+    default tile 8 at stride 1 or 2), which is several times cheaper than an int64 division."""
+    if divisor & (divisor - 1) == 0:
+        return x.bitwise_right_shift_(divisor.bit_length() - 1)
+    return x.floor_divide_(divisor)
 
 
 def _dot(a: tuple[int, ...], b: tuple[int, ...]) -> int:
@@ -174,7 +182,7 @@ def _inside(
         _, y, z = frustum.shape
         ix, iy, iz = (stride * v.clamp(max=g - 1) for v, g in zip(axes, g_out))
         flat = (ix * (y * z))[:, :, None, None] + (iy * z)[:, None, :, None] + iz[:, None, None, :]
-        inside &= frustum.reshape(-1)[flat]
+        inside &= frustum.reshape(-1).index_select(0, flat.view(-1)).view(flat.shape)
     return inside.unsqueeze(1)
 
 

@@ -98,8 +98,10 @@ def _dahnert(semantic: torch.Tensor, instance: torch.Tensor) -> Segments:
 
 
 def _buol(semantic: torch.Tensor, instance: torch.Tensor, class_table: ClassTable) -> Segments:
-    stuff_ids = torch.tensor(class_table.stuff, dtype=torch.long, device=semantic.device)
-    stuff = torch.isin(semantic, stuff_ids)
+    # A lookup table instead of isin (labels are already checked to lie in 0..NUM_LOGITS-1).
+    is_stuff = torch.zeros(NUM_LOGITS, dtype=torch.bool, device=semantic.device)
+    is_stuff[list(class_table.stuff)] = True
+    stuff = is_stuff[semantic.clamp(0, NUM_LOGITS - 1)]
     present = (semantic != VOID) & (stuff | (instance > 0))
     things = torch.where(stuff, 0, instance)[present]
     radix = int(things.max()) + 1 if things.numel() else 1

@@ -106,9 +106,7 @@ def surface_segments(
     keep = segments.index >= 0
     if dist is not None:
         keep &= dist.abs() < protocol.surface_threshold
-    flat = labelled[keep]
-    _, y, z = semantic.shape
-    coords = torch.stack((flat // (y * z), flat // z % y, flat % z))
+    coords = _unravel(labelled[keep], semantic.shape)
     return SurfaceSegments(
         coords=coords,
         member=segments.index[keep],
@@ -117,11 +115,27 @@ def surface_segments(
     )
 
 
+def _unravel(flat: torch.Tensor, shape: torch.Size) -> torch.Tensor:
+    """(N,) int64 flat indices into an (X, Y, Z) volume -> (3, N) coordinates.
+
+    Shifts and masks replace the int64 divisions when Y and Z are powers of two (every grid
+    of the references), several times cheaper per voxel.
+    """
+    _, y, z = shape
+    if y & (y - 1) == 0 and z & (z - 1) == 0:
+        ybits, zbits = y.bit_length() - 1, z.bit_length() - 1
+        return torch.stack((flat >> (ybits + zbits), (flat >> zbits) & (y - 1), flat & (z - 1)))
+    return torch.stack((flat // (y * z), flat // z % y, flat % z))
+
+
 def _check_labels(
     sem: torch.Tensor, ins: torch.Tensor, protocol: PRQProtocol, names: tuple[str, str]
 ) -> None:
-    allowed = torch.tensor((VOID, *protocol.class_table.categories), device=sem.device)
-    bad = ~torch.isin(sem, allowed)
+    allowed = (VOID, *protocol.class_table.categories)
+    # A lookup table over 0..max(allowed) instead of isin: one gather per voxel.
+    table = torch.zeros(max(allowed) + 2, dtype=torch.bool, device=sem.device)
+    table[list(allowed)] = True
+    bad = ~table[sem.clamp(0, max(allowed) + 1)] | (sem < 0)
     if bad.any():
         found = sem[bad].unique()[:8].tolist()
         raise ValueError(
@@ -149,11 +163,16 @@ def _labelled_voxels(
     # A max over the raw bytes finds the runs holding a label (negative ones too) at memory
     # speed; nonzero(), several times slower per voxel, then searches only those runs.
     hit = rows.view(torch.uint8).amax(dim=1).nonzero().squeeze(1)
-    found = rows.index_select(0, hit).view(-1).nonzero().squeeze(1)
-    flat = hit.index_select(0, found // run) * run + found % run
-    values = [
-        None if vol is None else vol.reshape(-1).index_select(0, flat)
-        for vol in (semantic, *others)
+    gathered = rows.index_select(0, hit).view(-1)
+    found = gathered.nonzero().squeeze(1)
+    if run & (run - 1) == 0:  # shifts instead of int64 divisions
+        shift = run.bit_length() - 1
+        flat = (hit.index_select(0, found >> shift) << shift) | (found & (run - 1))
+    else:
+        flat = hit.index_select(0, found // run) * run + found % run
+    # The labels come from the compact copy of the hit runs, not from the whole volume again.
+    values = [gathered.index_select(0, found)] + [
+        None if vol is None else vol.reshape(-1).index_select(0, flat) for vol in others
     ]
     return flat, values
 
