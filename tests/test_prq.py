@@ -305,3 +305,21 @@ def test_instance_ids_need_not_be_small(protocol):
         large[key][large[key] == 1] = 2_000_000_011  # beyond LABEL_DIVISOR and the rank table
         large[key][large[key] == 2] = 1000
     assert_same(score([large], protocol), score([small], protocol))
+
+
+@pytest.mark.parametrize("shape", [(4, 8, 16), (3, 5, 7)])
+def test_unravel_shift_and_division_paths_equal_numpy(shape):
+    from buol.metrics.surface import _unravel
+
+    flat = torch.arange(math.prod(shape))[::3]
+    expected = np.stack(np.unravel_index(flat.numpy(), shape))
+    np.testing.assert_array_equal(_unravel(flat, torch.Size(shape)).numpy(), expected)
+
+
+@pytest.mark.parametrize("divisor", [8, 16, 6])
+def test_floor_division_by_shift_matches_floor_divide_on_negatives(divisor):
+    from buol.metrics.overlap import _floor_div_
+
+    x = torch.arange(-40, 41)
+    expected = torch.div(x, divisor, rounding_mode="floor")
+    assert torch.equal(_floor_div_(x.clone(), divisor), expected)
