@@ -10,6 +10,10 @@ sample (6 GT segments, a perturbed prediction) is timed as a second frame. The n
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/prq.py [--threads 2] [--repeats 5]
         [--device cpu|cuda] [--no-naive]
+
+Leave ``OMP_WAIT_POLICY`` unset: the metric runs a few hundred small tensor ops per frame, and
+with ``PASSIVE`` (which ``train.py`` sets for training) every parallel region waits for
+sleeping threads to wake up, which made the 2-thread metric about 1.8x slower (measured).
 """
 
 from __future__ import annotations
@@ -153,7 +157,8 @@ def main() -> None:
         frames["3D-Front sample"] = real
     print(
         f"device {args.device}, {torch.get_num_threads()} threads, min of {args.repeats} runs, "
-        f"load average {os.getloadavg()[0]:.1f}"
+        f"load average {os.getloadavg()[0]:.1f}, "
+        f"OMP_WAIT_POLICY {os.environ.get('OMP_WAIT_POLICY', 'unset')}"
     )
     for name, frame in frames.items():
         sizes = {s: int((frame[f"{s}_semantic"] > 0).sum()) for s in ("gt", "pred")}
