@@ -151,7 +151,7 @@ def build_sample(
             frame's grid size.
         dataset_mask: (G, G, G) bool dataset-wide frustum mask, used when the frame has none.
         volumes: also build the 3D targets; False gives only what the 2D stage trains on (the
-            2D targets, ``occupancy2d`` and its weight), half the time and 1/8 of the bytes.
+            2D targets, ``occupancy2d`` and its weight), about half the time, 1/7 of the bytes.
         **options: fields of ``TargetOptions``.
 
     Returns:
