@@ -20,6 +20,7 @@ targets:
 limit_frames: null
 pin_memory: false
 synthetic:  # buol.data.synthetic.SyntheticParams; regenerated when dataset.json differs
+  workers: 2  # generator processes (byte-identical output for any number); 1400 frames in ~1 min
   train: 1000
   val: 200
   test: 200
