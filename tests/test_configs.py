@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
+from omegaconf import OmegaConf
 
 from buol.lit.variants import VALID_ASSIGNMENTS
 
@@ -40,6 +41,12 @@ def test_paper_experiment_sets_the_paper_scale():
     assert list(cfg.model.stage3d.scheduler.milestones) == [32000, 38000]
     model2d = instantiate(cfg.model.stage2d.model)
     assert model2d.output_size == (120, 160)
+    # Iteration schedules: validation every 5000 global steps, not inherited epoch counting.
+    for stage in ("stage2d", "stage3d"):
+        budget = OmegaConf.to_container(cfg.budget[stage])
+        budget.pop("batch_size")
+        trainer = instantiate(cfg.trainer, **budget, logger=False, enable_checkpointing=False)
+        assert trainer.check_val_every_n_epoch is None and trainer.val_check_interval == 5000
 
 
 def test_ablation_sweep_config_covers_both_tables():

@@ -54,9 +54,12 @@ budget:
     max_steps: 50000
     max_epochs: -1
     batch_size: 32
+    # Every 5000 iterations across epochs (Lightning counts within an epoch unless this is null).
     val_check_interval: 5000
+    check_val_every_n_epoch: null
   stage3d:
     max_steps: 40000
     max_epochs: -1
     batch_size: 8
     val_check_interval: 5000
+    check_val_every_n_epoch: null
