@@ -360,3 +360,17 @@ def test_frustum_grid_convention_is_the_lifting_grid():
     lifting = FrustumGrid(FRONT3D_INTRINSICS.rescale(80, 60), grid_size=64, voxel_size=0.12)
     assert np.allclose(setup.grid.centre, lifting.centre)
     assert np.array_equal(setup.frustum, lifting.frustum_mask().numpy())
+
+
+def test_parallel_generation_after_torch_ran_multithreaded(tmp_path):
+    """train.py generates the data after torch has used its OpenMP pool; forked workers must
+    not hang on it (they did before the pool initializer made them single-threaded)."""
+    code = (
+        "import torch; torch.set_num_threads(2); x = torch.randn(1000, 1000); (x @ x).sum()\n"
+        "from buol.data.synthetic import ensure_synthetic\n"
+        f"ensure_synthetic({str(tmp_path / 's')!r}, train=4, val=2, test=2, seed=0, workers=2,"
+        " progress=False, frames_per_scene=2)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], timeout=180, capture_output=True)
+    assert done.returncode == 0, done.stderr.decode()[-2000:]
+    assert (tmp_path / "s" / "dataset.json").is_file()

@@ -143,6 +143,15 @@ def _work(task: tuple[Path, SyntheticParams, int, int]) -> None:
     write_frame(*task)
 
 
+def _single_threaded() -> None:
+    """Pool initializer. A child forked from a process whose OpenMP pool has run (any torch op
+    on 2+ threads, e.g. inside ``train.py``) hangs in its first parallel op; with one thread
+    torch never enters OpenMP, as in DataLoader workers. Workers are the parallelism here."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def _write_frames(out: Path, params: SyntheticParams, workers: int, progress: bool) -> None:
     tasks = [(out, params, s, f) for _, s, f in params.plan()]
     bar = tqdm(total=len(tasks), desc="synthetic rooms", unit="frame", disable=not progress)
@@ -154,7 +163,7 @@ def _write_frames(out: Path, params: SyntheticParams, workers: int, progress: bo
             return
         # Fork shares the imported modules; consecutive frames of a scene go to one worker.
         context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        with context.Pool(workers) as pool:
+        with context.Pool(workers, initializer=_single_threaded) as pool:
             for _ in pool.imap(_work, tasks, chunksize=params.frames_per_scene):
                 bar.update()
 
