@@ -35,7 +35,10 @@ def stage2d_key(cfg: DictConfig) -> str:
     """Hash of everything that determines the 2D checkpoint: 2D config, data, seed, budget."""
     data = {k: v for k, v in _container(cfg.data).items() if k not in {"num_workers", "batch_size"}}
     if isinstance(data.get("synthetic"), dict):  # generator processes do not change the data
+        from buol.data.synthetic.generate import VERSION
+
         data["synthetic"] = {k: v for k, v in data["synthetic"].items() if k != "workers"}
+        data["synthetic"]["version"] = VERSION  # new generator bytes: a new 2D checkpoint
     trainer = {k: v for k, v in _container(cfg.trainer).items() if k != "enable_progress_bar"}
     payload = {
         "stage2d": _container(cfg.model.stage2d),
