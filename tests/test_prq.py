@@ -323,3 +323,12 @@ def test_floor_division_by_shift_matches_floor_divide_on_negatives(divisor):
     x = torch.arange(-40, 41)
     expected = torch.div(x, divisor, rounding_mode="floor")
     assert torch.equal(_floor_div_(x.clone(), divisor), expected)
+
+
+@pytest.mark.parametrize("values", [(0, 1, 5, 12), (10, 11), ()])
+def test_is_in_lookup_equals_isin_including_out_of_range_ids(values):
+    from buol.classes import is_in
+
+    labels = torch.arange(-3, 20)
+    expected = torch.isin(labels, torch.tensor(values, dtype=torch.long))
+    assert torch.equal(is_in(labels, values), expected)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
+
 NUM_LOGITS = 13
 VOID = 0
 WALL, FLOOR, CEILING = 10, 11, 12
@@ -67,3 +69,12 @@ def class_table(name: str) -> ClassTable:
     if name not in tables:
         raise ValueError(f"unknown class table {name!r}; expected one of {sorted(tables)}")
     return tables[name]
+
+
+def is_in(labels: torch.Tensor, values: tuple[int, ...]) -> torch.Tensor:
+    """``torch.isin(labels, values)`` for integer category ids, by table lookup (one gather per
+    element instead of a search); ids outside 0..max(values), negative ones too, are False."""
+    top = max(values, default=-1) + 1
+    table = torch.zeros(top + 1, dtype=torch.bool, device=labels.device)
+    table[list(values)] = True
+    return table[labels.clamp(0, top)] & (labels >= 0)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from buol.classes import CEILING, FLOOR, NUM_LOGITS, WALL
+from buol.classes import CEILING, FLOOR, NUM_LOGITS, WALL, is_in
 from buol.geometry import FrustumGrid
 
 REFERENCE_PIXELS = 320 * 240  # image area the reference's pixel thresholds refer to
@@ -221,13 +221,6 @@ def dilate(volume: torch.Tensor, size: int) -> torch.Tensor:
             grown.narrow(axis, 0, n - 1).logical_or_(out.narrow(axis, 1, n - 1))
             out = grown
     return out
-
-
-def is_in(labels: torch.Tensor, values: tuple[int, ...]) -> torch.Tensor:
-    """Bool mask of ``labels`` (int64 categories 0..12) in ``values``, by table lookup."""
-    table = torch.zeros(NUM_LOGITS, dtype=torch.bool)
-    table[list(values)] = True
-    return table[labels]
 
 
 def multiplane_occupancy(

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from buol.classes import FLOOR, NUM_LOGITS, VOID, WALL, ClassTable
+from buol.classes import FLOOR, NUM_LOGITS, VOID, WALL, ClassTable, is_in
 from buol.metrics.protocol import SegmentRule
 
 
@@ -98,10 +98,7 @@ def _dahnert(semantic: torch.Tensor, instance: torch.Tensor) -> Segments:
 
 
 def _buol(semantic: torch.Tensor, instance: torch.Tensor, class_table: ClassTable) -> Segments:
-    # A lookup table instead of isin (labels are already checked to lie in 0..NUM_LOGITS-1).
-    is_stuff = torch.zeros(NUM_LOGITS, dtype=torch.bool, device=semantic.device)
-    is_stuff[list(class_table.stuff)] = True
-    stuff = is_stuff[semantic.clamp(0, NUM_LOGITS - 1)]
+    stuff = is_in(semantic, class_table.stuff)
     present = (semantic != VOID) & (stuff | (instance > 0))
     things = torch.where(stuff, 0, instance)[present]
     radix = int(things.max()) + 1 if things.numel() else 1

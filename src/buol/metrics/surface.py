@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
-from buol.classes import VOID
+from buol.classes import VOID, is_in
 from buol.metrics.protocol import PRQProtocol
 from buol.metrics.segments import build_segments
 
@@ -131,11 +131,7 @@ def _unravel(flat: torch.Tensor, shape: torch.Size) -> torch.Tensor:
 def _check_labels(
     sem: torch.Tensor, ins: torch.Tensor, protocol: PRQProtocol, names: tuple[str, str]
 ) -> None:
-    allowed = (VOID, *protocol.class_table.categories)
-    # A lookup table over 0..max(allowed) instead of isin: one gather per voxel.
-    table = torch.zeros(max(allowed) + 2, dtype=torch.bool, device=sem.device)
-    table[list(allowed)] = True
-    bad = ~table[sem.clamp(0, max(allowed) + 1)] | (sem < 0)
+    bad = ~is_in(sem, (VOID, *protocol.class_table.categories))
     if bad.any():
         found = sem[bad].unique()[:8].tolist()
         raise ValueError(
