@@ -108,7 +108,7 @@ def test_reference_sample_dahnert_drops_the_136_pixel_table(reference_data, tmp_
     sample = reference_data / "front3d-sample"
     seg = np.load(sample / "segmentation_0007.mapped.npz")["data"]
     (predictions / "scene").mkdir(parents=True)
-    np.savez(predictions / "scene/0007.npz", semantic=seg[0], instance=seg[1],
+    np.savez_compressed(predictions / "scene/0007.npz", semantic=seg[0], instance=seg[1],
              geometry=np.load(sample / "geometry_0007.npz")["data"])  # fmt: skip
     buol, _ = evaluate(root, "val", predictions, protocol="buol")
     assert buol["prq"] == 100.0 and buol["tp/table"] == 2

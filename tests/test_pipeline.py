@@ -68,6 +68,8 @@ def test_every_variant_runs_both_stages(tmp_path, data_root, model, assignment):
     metrics = json.loads((tmp_path / "run" / "test_metrics.json").read_text())
     assert 0.0 <= metrics["test/prq"] <= 100.0
     assert (tmp_path / "run" / "test_table.md").read_text().startswith("| PRQ")
+    # A fast_dev_run cannot be resumed: no resumable checkpoints (tens of MB each) are written.
+    assert not list((tmp_path / "run").glob("checkpoints_*"))
 
 
 def test_impossible_combination_fails_at_start_naming_the_valid_ones(tmp_path, data_root):
@@ -132,6 +134,32 @@ def test_2d_stage_is_reused_from_the_cache(tmp_path, data_root):
     assert not (tmp_path / "two" / "run" / "model2d.ckpt").exists()
 
 
+def test_ckpt_path_resumes_the_2d_stage(tmp_path, data_root):
+    """last.ckpt keeps the optimizer state and resumes; model2d.ckpt (the frozen model) is
+    weights only."""
+    common = ["stage=2d", "cache_2d=false", "trainer.limit_train_batches=1",
+              "trainer.limit_val_batches=1"]  # fmt: skip
+    run(tiny_config(tmp_path / "one", data_root, *common, "budget.stage2d.max_epochs=1"))
+    last = tmp_path / "one" / "run" / "checkpoints_2d" / "last.ckpt"
+    ckpt = torch.load(last, map_location="cpu", weights_only=True)  # as Lightning resumes
+    assert ckpt["global_step"] == 1 and ckpt["optimizer_states"]
+    final = torch.load(
+        tmp_path / "one" / "run" / "model2d.ckpt", map_location="cpu", weights_only=False
+    )
+    assert (
+        "optimizer_states" not in final and final["state_dict"].keys() == ckpt["state_dict"].keys()
+    )
+
+    resumed = tiny_config(
+        tmp_path / "two", data_root, *common, "budget.stage2d.max_epochs=2", f"ckpt_path={last}"
+    )
+    run(resumed)
+    after = torch.load(tmp_path / "two" / "run" / "model2d.ckpt", weights_only=False)
+    assert after["global_step"] == 2 and after["epoch"] == 2  # one more epoch, not two
+    # One resumable file per stage, not another 155 MB copy per epoch.
+    assert [p.name for p in (tmp_path / "two/run/checkpoints_2d").iterdir()] == ["last.ckpt"]
+
+
 def test_oracle_2d_runs_the_3d_stage_on_ground_truth_2d(tmp_path, data_root):
     cfg = tiny_config(
         tmp_path, data_root, "model.stage3d.oracle2d=true", "trainer.fast_dev_run=true"
@@ -139,3 +167,18 @@ def test_oracle_2d_runs_the_3d_stage_on_ground_truth_2d(tmp_path, data_root):
     run(cfg)
     metrics = json.loads((tmp_path / "run" / "test_metrics.json").read_text())
     assert 0.0 <= metrics["test/prq"] <= 100.0
+
+
+def test_ckpt_path_resumes_the_3d_stage(tmp_path, data_root):
+    common = ["cache_2d=false", "trainer.limit_train_batches=1", "trainer.limit_val_batches=1",
+              "trainer.limit_test_batches=1", "budget.stage2d.max_epochs=1"]  # fmt: skip
+    run(tiny_config(tmp_path / "one", data_root, *common, "budget.stage3d.max_epochs=1"))
+    first = tmp_path / "one" / "run"
+    resumed = tiny_config(
+        tmp_path / "two", data_root, *common, "budget.stage3d.max_epochs=2",
+        f"ckpt_2d={first / 'model2d.ckpt'}", f"ckpt_path={first / 'checkpoints_3d' / 'last.ckpt'}",
+    )  # fmt: skip
+    run(resumed)
+    last = torch.load(tmp_path / "two/run/checkpoints_3d/last.ckpt", weights_only=True)
+    assert last["global_step"] == 2 and last["epoch"] == 2
+    assert (tmp_path / "two" / "run" / "test_metrics.json").is_file()

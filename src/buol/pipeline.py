@@ -70,9 +70,15 @@ def _trainer(cfg: DictConfig, stage: str, output_dir: Path, logger, datamodule) 
     budget = _container(cfg.budget[f"stage{stage}"])
     # The two stages may use different batch sizes (paper: 32 for 2D, 8 for 3D).
     datamodule.batch_size = budget.pop("batch_size", None) or cfg.data.batch_size
-    ckpt = ModelCheckpoint(dirpath=output_dir / f"checkpoints_{stage}", save_last=True)
+    # One resumable checkpoint per stage, last.ckpt (with optimizer state: 155 MB for the default
+    # 2D model), not a second copy per epoch. A fast_dev_run cannot be resumed, so it writes
+    # none, as Lightning documents for that mode.
+    callbacks = []
+    if not cfg.trainer.get("fast_dev_run"):
+        dirpath = output_dir / f"checkpoints_{stage}"
+        callbacks.append(ModelCheckpoint(dirpath=dirpath, save_top_k=0, save_last=True))
     return hydra.utils.instantiate(
-        cfg.trainer, **budget, callbacks=[ckpt], logger=logger, default_root_dir=str(output_dir)
+        cfg.trainer, **budget, callbacks=callbacks, logger=logger, default_root_dir=str(output_dir)
     )
 
 
@@ -130,8 +136,10 @@ def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path:
     finally:
         datamodule.volumes = True
     _finish_loggers(loggers)
+    # The frozen 2D model the 3D stage loads: weights only (a third of the size); resuming the
+    # 2D stage uses checkpoints_2d/last.ckpt, which keeps the optimizer state.
     final = output_dir / "model2d.ckpt"
-    trainer.save_checkpoint(final)
+    trainer.save_checkpoint(final, weights_only=True)
     if cfg.cache_2d and not cfg.trainer.fast_dev_run:
         _publish(final, cached)
     return final

@@ -5,7 +5,20 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 
 import torch
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from torch import Tensor
+
+
+def plain(value):
+    """``value`` with OmegaConf containers turned into dicts and lists.
+
+    Hydra hands dict arguments to constructors as ``DictConfig``; saved as hyperparameters they
+    would make every checkpoint fail ``torch.load(weights_only=True)``, which Lightning uses
+    when resuming (``ckpt_path=``).
+    """
+    if isinstance(value, DictConfig | ListConfig):
+        return OmegaConf.to_container(value, resolve=True)
+    return value
 
 
 def total_loss(losses: Mapping[str, Tensor]) -> Tensor:

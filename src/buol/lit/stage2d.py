@@ -13,7 +13,7 @@ from torchmetrics.classification import MulticlassJaccardIndex
 
 from buol.classes import NUM_LOGITS
 from buol.classes import class_table as get_class_table
-from buol.lit.common import build_optimizers, log_training_loss, total_loss
+from buol.lit.common import build_optimizers, log_training_loss, plain, total_loss
 
 STAGE_KEY = "buol_stage"
 
@@ -43,7 +43,7 @@ class Stage2D(L.LightningModule):
         dataset: str = "front3d",
     ) -> None:
         super().__init__()
-        self.save_hyperparameters(ignore=["model", "loss", "optimizer", "scheduler"])
+        self.save_hyperparameters({"model_config": plain(model_config), "dataset": dataset})
         self.model, self.loss = model, loss
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
         self.val_loss, self.test_loss = MeanMetric(), MeanMetric()

@@ -11,7 +11,7 @@ from torch import Tensor, nn
 
 from buol.classes import NUM_LOGITS
 from buol.classes import class_table as get_class_table
-from buol.lit.common import build_optimizers, log_training_loss, total_loss
+from buol.lit.common import build_optimizers, log_training_loss, plain, total_loss
 from buol.lit.frozen2d import build_frozen, load_model2d
 from buol.lit.stage2d import STAGE_KEY
 from buol.lit.visual import front_view, log_category_chart, log_samples
@@ -74,10 +74,10 @@ class Stage3D(L.LightningModule):
             raise ValueError("Stage3D needs model2d_checkpoint (a Stage2D checkpoint)")
         self.save_hyperparameters(
             {
-                "model2d_config": model2d_config,
+                "model2d_config": plain(model2d_config),
                 "grouping": grouping,
                 "dataset": dataset,
-                "grouping_options": grouping_options or {},
+                "grouping_options": plain(grouping_options) or {},
             }
         )
         self.lifting, self.model, self.loss = lifting, model, loss
