@@ -176,9 +176,18 @@ def test_ckpt_path_resumes_the_3d_stage(tmp_path, data_root):
     first = tmp_path / "one" / "run"
     resumed = tiny_config(
         tmp_path / "two", data_root, *common, "budget.stage3d.max_epochs=2",
-        f"ckpt_2d={first / 'model2d.ckpt'}", f"ckpt_path={first / 'checkpoints_3d' / 'last.ckpt'}",
+        f"ckpt_path={first / 'checkpoints_3d' / 'last.ckpt'}",
     )  # fmt: skip
     run(resumed)
-    last = torch.load(tmp_path / "two/run/checkpoints_3d/last.ckpt", weights_only=True)
+    second = tmp_path / "two" / "run"
+    assert not (second / "model2d.ckpt").exists()  # the 3D checkpoint holds the 2D model
+    last = torch.load(second / "checkpoints_3d/last.ckpt", weights_only=True)
     assert last["global_step"] == 2 and last["epoch"] == 2
-    assert (tmp_path / "two" / "run" / "test_metrics.json").is_file()
+    assert (second / "test_metrics.json").is_file()
+
+    other = tiny_config(
+        tmp_path / "three", data_root, *common, "data.num_planes=20",
+        f"ckpt_path={first / 'checkpoints_3d' / 'last.ckpt'}",
+    )  # fmt: skip
+    with pytest.raises(Exception, match=r"Stage3D checkpoint is incompatible.*num_planes=25"):
+        run(other)

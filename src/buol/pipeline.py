@@ -109,8 +109,14 @@ def _publish(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)
 
 
-def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path:
-    """Train (or reuse) the 2D model; returns the path of its checkpoint."""
+def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path | None:
+    """Train (or reuse) the 2D model; returns the path of its checkpoint.
+
+    None when resuming the 3D stage: its checkpoint holds the frozen 2D model.
+    """
+    if cfg.ckpt_path and not cfg.ckpt_2d and checkpoint_stage(cfg.ckpt_path) == "3d":
+        log.info("resuming the 3D stage from %s with the 2D model it holds", cfg.ckpt_path)
+        return None
     if cfg.ckpt_2d:
         if checkpoint_stage(cfg.ckpt_2d) != "2d":
             raise ValueError(f"ckpt_2d={cfg.ckpt_2d} is a 3D-stage checkpoint, not a 2D one")
@@ -145,13 +151,24 @@ def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path:
     return final
 
 
-def train_3d(cfg: DictConfig, datamodule, output_dir: Path, ckpt_2d: Path) -> dict[str, float]:
+def _frozen_2d(cfg: DictConfig, ckpt_2d: Path | None) -> dict:
+    """Where Stage3D gets its frozen 2D model: a Stage2D checkpoint, or the config stored in the
+    Stage3D checkpoint being resumed (whose weights Lightning then restores)."""
+    expected = model_spec(_container(cfg.model.stage2d.model))
+    if ckpt_2d is not None:
+        return {"model2d_checkpoint": str(ckpt_2d), "expected_model2d": expected}
+    ckpt = torch.load(cfg.ckpt_path, map_location="cpu", weights_only=True, mmap=True)
+    config = ckpt.get("hyper_parameters", {}).get("model2d_config")
+    if not config:
+        raise ValueError(f"checkpoint {cfg.ckpt_path} does not record its model2d_config")
+    return {"model2d_config": config, "expected_model2d": expected}
+
+
+def train_3d(
+    cfg: DictConfig, datamodule, output_dir: Path, ckpt_2d: Path | None
+) -> dict[str, float]:
     """Train the 3D stage on a frozen 2D model and test it; returns the test metrics."""
-    module = hydra.utils.instantiate(
-        cfg.model.stage3d,
-        model2d_checkpoint=str(ckpt_2d),
-        expected_model2d=model_spec(_container(cfg.model.stage2d.model)),
-    )
+    module = hydra.utils.instantiate(cfg.model.stage3d, **_frozen_2d(cfg, ckpt_2d))
     loggers = _loggers(cfg, "3d")
     trainer = _trainer(cfg, "3d", output_dir, loggers, datamodule)
     resume = cfg.ckpt_path if cfg.ckpt_path and checkpoint_stage(cfg.ckpt_path) == "3d" else None

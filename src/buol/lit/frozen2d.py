@@ -66,12 +66,15 @@ def load_model2d(path: str | Path, expected: dict | None = None) -> tuple[nn.Mod
     config = ckpt.get("hyper_parameters", {}).get("model_config")
     if not config:
         raise ValueError(f"2D checkpoint {path} does not record its model_config")
+    check_compatible(config, expected, source=f"2D checkpoint {path}")
+    return build_frozen(config, ckpt["state_dict"], source=str(path)), config
+
+
+def check_compatible(config: dict, expected: dict | None, source: str) -> None:
+    """Raise naming ``source`` if a stored 2D model config disagrees with this run's."""
     problems = _mismatch(config, expected) if expected else []
     if problems:
-        raise ValueError(
-            f"2D checkpoint {path} is incompatible with this run: " + "; ".join(problems)
-        )
-    return build_frozen(config, ckpt["state_dict"], source=str(path)), config
+        raise ValueError(f"{source} is incompatible with this run: " + "; ".join(problems))
 
 
 def build_frozen(config: dict, state_dict: dict | None, source: str) -> nn.Module:

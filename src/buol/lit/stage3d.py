@@ -12,7 +12,7 @@ from torch import Tensor, nn
 from buol.classes import NUM_LOGITS
 from buol.classes import class_table as get_class_table
 from buol.lit.common import build_optimizers, log_training_loss, plain, total_loss
-from buol.lit.frozen2d import build_frozen, load_model2d
+from buol.lit.frozen2d import build_frozen, check_compatible, load_model2d
 from buol.lit.stage2d import STAGE_KEY
 from buol.lit.visual import front_view, log_category_chart, log_samples
 from buol.models.grouping2d import panoptic2d
@@ -69,6 +69,7 @@ class Stage3D(L.LightningModule):
         if model2d_checkpoint is not None:
             self.model2d, model2d_config = load_model2d(model2d_checkpoint, expected_model2d)
         elif model2d_config is not None:  # restored from a Stage3D checkpoint: weights follow
+            check_compatible(model2d_config, expected_model2d, source="the Stage3D checkpoint")
             self.model2d = build_frozen(model2d_config, None, source="Stage3D checkpoint")
         else:
             raise ValueError("Stage3D needs model2d_checkpoint (a Stage2D checkpoint)")
