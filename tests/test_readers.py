@@ -11,19 +11,16 @@ import pytest
 import torch
 from scipy.ndimage import map_coordinates
 
-from buol.data.io import DataError, write_npz
-from buol.data.matterport import flip_xy
-from buol.data.readers import (
+from buol.data.dataset_root import (
     DatasetInfo,
-    RawFrame,
     dataset_frustum_mask,
-    frame_paths,
     read_dataset_info,
-    read_frame,
     read_split,
     write_dataset_info,
-    write_frame,
 )
+from buol.data.io import DataError, write_npz
+from buol.data.matterport import flip_xy
+from buol.data.readers import RawFrame, frame_paths, read_frame, write_frame
 from buol.geometry import FRONT3D_INTRINSICS, FrustumGrid, Intrinsics, scaled_grid
 
 FRONT3D_FRAME = "front3d-sample/0007"

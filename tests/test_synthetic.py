@@ -16,8 +16,9 @@ import numpy as np
 import OpenEXR
 import pytest
 
+from buol.data.dataset_root import read_split
 from buol.data.io import read_exr_depth, read_rgb
-from buol.data.readers import read_frame, read_split
+from buol.data.readers import read_frame
 from buol.data.synthetic import SyntheticParams, ensure_synthetic, generate_synthetic
 from buol.data.synthetic import generate as gen
 from buol.data.synthetic.cli import main

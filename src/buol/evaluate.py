@@ -33,14 +33,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from buol.classes import class_table
 from buol.data.dataset import frame_grid
+from buol.data.dataset_root import dataset_frustum_mask, read_dataset_info, read_split
 from buol.data.io import read_npz
-from buol.data.readers import (
-    RawFrame,
-    dataset_frustum_mask,
-    read_dataset_info,
-    read_frame,
-    read_split,
-)
+from buol.data.readers import RawFrame, read_frame
 from buol.data.targets2d import filter_instances, renumber
 from buol.geometry import FrustumGrid
 from buol.metrics import PanopticReconstructionQuality, PRQProtocol

@@ -28,15 +28,9 @@ from tqdm import tqdm
 
 from buol.classes import FRONT3D
 from buol.data import front3d
+from buol.data.dataset_root import read_dataset_info, read_split, split_frame
 from buol.data.io import DataError, read_npz
-from buol.data.readers import (
-    RawFrame,
-    frame_paths,
-    read_dataset_info,
-    read_frame,
-    read_split,
-    split_frame,
-)
+from buol.data.readers import RawFrame, frame_paths, read_frame
 from buol.geometry import FrustumGrid, Intrinsics
 
 MAX_FOV_DEG = (20.0, 150.0)  # a pinhole camera outside this range is a unit or size mix-up

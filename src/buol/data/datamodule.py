@@ -11,7 +11,7 @@ from torch.utils.data import DataLoader
 from buol.classes import ClassTable, class_table
 from buol.data import front3d
 from buol.data.dataset import FrameDataset
-from buol.data.readers import read_dataset_info
+from buol.data.dataset_root import read_dataset_info
 from buol.data.targets import TargetOptions
 from buol.geometry import FRONT3D_INTRINSICS, FrustumGrid
 

@@ -11,13 +11,8 @@ import torch
 from torch.utils.data import Dataset
 
 from buol.classes import class_table
-from buol.data.readers import (
-    DATASETS,
-    dataset_frustum_mask,
-    read_dataset_info,
-    read_frame,
-    read_split,
-)
+from buol.data.dataset_root import dataset_frustum_mask, read_dataset_info, read_split
+from buol.data.readers import DATASETS, read_frame
 from buol.data.targets import TargetOptions, build_sample
 from buol.geometry import FrustumGrid, Intrinsics
 
