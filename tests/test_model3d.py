@@ -10,9 +10,9 @@ import pytest
 import torch
 from scipy import ndimage
 
-from buol.models.blocks3d import dilate, upsample, upsample_at
 from buol.models.losses3d import Loss3D
 from buol.models.model3d import FUSION_KEYS, Model3D
+from buol.models.ops3d import dilate, upsample, upsample_at
 
 SMALL = {  # narrow widths keep the tests fast; the architecture is the same
     "stem_channels": 8,

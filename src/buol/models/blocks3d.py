@@ -4,21 +4,18 @@ The official BUOL code runs these layers as sparse MinkowskiEngine convolutions;
 library is available on CPU, so they are dense ``Conv3d`` layers over the whole grid here. All
 tensors are float32 ``(B, C, D, H, W)`` volumes; strides are relative to the block input.
 
-Upsampling (decoder stages and the final stride-2 -> full-grid step) is trilinear with
-``align_corners=False`` everywhere: it maps output voxel ``x`` to input ``(x + 0.5) / 2 - 0.5``
-at any grid size, so there is no size-dependent drift (the official 128^3 -> 256^3
-``align_corners=True`` maps ``k`` to ``2.008 k``). Training and inference use the same layers, so
-the constant quarter-voxel phase relative to the strided convolutions is learned.
+Upsampling is ``buol.models.ops3d.upsample`` (trilinear, ``align_corners=False``).
 """
 
 from __future__ import annotations
 
-from itertools import product
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from buol.models.ops3d import upsample
 
 Norm = Literal["batch", "instance"]
 
@@ -153,48 +150,6 @@ class ASPP3d(nn.Module):
         return self.project(torch.cat([b(x) for b in self.branches] + [pooled], dim=1))
 
 
-def upsample(
-    x: Tensor,
-    size: tuple[int, ...] | torch.Size,
-    mode: Literal["trilinear", "nearest"] = "trilinear",
-) -> Tensor:
-    """Resize (B, C, d, h, w) to ``size``: trilinear, ``align_corners=False`` (module docstring),
-    or nearest."""
-    if mode == "nearest":
-        return F.interpolate(x, size=tuple(size), mode="nearest")
-    return F.interpolate(x, size=tuple(size), mode="trilinear", align_corners=False)
-
-
-def upsample_at(
-    x: Tensor, index: tuple[Tensor, Tensor, Tensor, Tensor], size: tuple[int, int, int]
-) -> Tensor:
-    """``upsample(x, size)[b, :, i, j, k]`` at given voxels without building the dense volume.
-
-    Same source coordinates and weights as the trilinear ``align_corners=False`` kernel
-    (src = (dst + 0.5) * in / out - 0.5, clamped to [0, in - 1]), so losses on a few voxels
-    of the full grid cost a gather instead of a full-grid upsampling.
-
-    Args:
-        x: (B, C, d, h, w) float volume.
-        index: (b, i, j, k), four (N,) int64 tensors of voxels of the (B, *size) grid.
-        size: the full grid (D, H, W).
-
-    Returns:
-        (N, C) float, the upsampled values at the voxels.
-    """
-    corners = []
-    for dst, n_in, n_out in zip(index[1:], x.shape[2:], size, strict=True):
-        src = ((dst.to(x.dtype) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
-        low = src.long()  # src >= 0, so truncation is floor
-        weight = (src - low)[:, None]
-        corners.append(((low, 1 - weight), ((low + 1).clamp(max=n_in - 1), weight)))
-    x = x.movedim(1, -1)
-    out = x.new_zeros(len(index[0]), x.shape[-1])
-    for (i, wi), (j, wj), (k, wk) in product(*corners):
-        out = out + x[index[0], i, j, k] * (wi * wj * wk)
-    return out
-
-
 class Decoder3d(nn.Module):
     """Panoptic-DeepLab decoder in 3D: ASPP on res5, then three upsample + skip + fuse stages.
 
@@ -291,34 +246,3 @@ class Heads3d(nn.Module):
             parts = self.predict(x).split(list(self.outputs.values()), dim=1)
             return dict(zip(self.outputs, parts, strict=True))
         return {name: self.predict[name](self.hidden[name](x)) for name in self.outputs}
-
-
-def dilate(mask: Tensor, kernel_size: int) -> Tensor:
-    """Cubic binary dilation of a bool volume.
-
-    Args:
-        mask: (B, D, H, W) bool.
-        kernel_size: odd edge length of the cube (the official code uses 5).
-
-    Returns:
-        (B, D, H, W) bool, True where any voxel of the centred cube is True.
-    """
-    if kernel_size < 1 or kernel_size % 2 != 1:
-        raise ValueError(f"dilation kernel_size must be a positive odd int, got {kernel_size}")
-    if mask.dim() != 4 or mask.dtype != torch.bool:
-        raise ValueError(f"mask must be (B, D, H, W) bool, got {tuple(mask.shape)} {mask.dtype}")
-    if kernel_size == 1:
-        return mask
-    # A cube is separable: OR of shifted copies along each axis in turn costs 3k boolean ops
-    # per voxel (max_pool3d on a float copy is ~30x slower on CPU).
-    r = kernel_size // 2
-    for dim in (1, 2, 3):
-        n = mask.shape[dim]
-        pad = [0] * 6
-        pad[2 * (3 - dim)] = pad[2 * (3 - dim) + 1] = r
-        padded = F.pad(mask, pad)
-        out = padded.narrow(dim, 0, n).clone()
-        for shift in range(1, kernel_size):
-            out |= padded.narrow(dim, shift, n)
-        mask = out
-    return mask

@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from buol.models.blocks3d import dilate, upsample_at
+from buol.models.ops3d import dilate, upsample_at
 
 
 class Voxels:

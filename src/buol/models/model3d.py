@@ -16,15 +16,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from buol.classes import NUM_LOGITS
-from buol.models.blocks3d import (
-    ConvNormReLU,
-    Decoder3d,
-    Heads3d,
-    Norm,
-    ResNet3d,
-    dilate,
-    upsample,
-)
+from buol.models.blocks3d import ConvNormReLU, Decoder3d, Heads3d, Norm, ResNet3d
+from buol.models.ops3d import dilate, upsample
 
 Fusion = Literal["hadamard", "concat", "instance"]
 
@@ -86,7 +79,7 @@ class Model3D(nn.Module):
 
     The stem halves the grid, the encoder reaches stride 16, the three decoders (semantic,
     instance, geometry) come back to stride 2 and the heads are trilinearly upsampled to the
-    full grid (``align_corners=False``, see ``blocks3d``). In training mode ``forward`` returns
+    full grid (``align_corners=False``, see ``ops3d``). In training mode ``forward`` returns
     the stride-2 head outputs by default, which ``Loss3D`` samples where it needs them; in eval
     mode it returns the full grid, and outside the lifted region dilated by ``region_kernel``
     the outputs hold the empty values of the official densification (occupancy logit -1,
