@@ -92,25 +92,39 @@ def category_table(runs: dict) -> list[str]:
     return lines
 
 
+def paired_gaps(better: dict, worse: dict, key: str = "prq") -> dict[int, float]:
+    """seed -> ``better[seed][key] - worse[seed][key]`` for the seeds both rows finished.
+
+    Every row of a seed lifts the same cached 2D model, which dominates the seed-to-seed spread
+    (one seed's 2D model can cost every row 4 PRQ), so rows are compared seed by seed."""
+    seeds = sorted(s for s in better if s in worse and key in better[s] and key in worse[s])
+    return {s: better[s][key] - worse[s][key] for s in seeds}
+
+
 def orderings(runs: dict) -> list[str]:
-    """Each ordering the paper claims, with our means, seed spreads and a plain verdict."""
+    """Each ordering the paper claims: our means, the paired per-seed gaps, a plain verdict."""
     lines = []
     for better, worse, what in paper.ORDERINGS:
         a, b = stats(runs.get(better, {}), "prq"), stats(runs.get(worse, {}), "prq")
-        if a is None or b is None:
+        gaps = paired_gaps(runs.get(better, {}), runs.get(worse, {}))
+        if a is None or b is None or not gaps:
             lines.append(f"- {what}: not measured (missing runs)")
             continue
-        gap = a[0] - b[0]
-        verdict = "holds" if gap > 0 else "does not hold"
-        spread = max(a[1], b[1])
-        clear = (
-            " (gap larger than the seed spread)"
-            if abs(gap) > spread
-            else (" (gap within the seed spread: not resolved by this sweep)")
+        values = list(gaps.values())
+        n = len(values)
+        every, none = {1: ("", ""), 2: (" in both seeds", " in either seed")}.get(
+            n, (f" in all {n} seeds", f" in any of {n} seeds")
         )
+        if all(g > 0 for g in values):
+            verdict = "holds" + every
+        elif all(g < 0 for g in values):
+            verdict = "does not hold" + none
+        else:
+            verdict = "mixed: holds in some seeds, not in others"
+        per_seed = ", ".join(f"seed {s}: {g:+.2f}" for s, g in gaps.items())
         lines.append(
-            f"- {what}: **{verdict}** — {a[0]:.2f} ± {a[1]:.2f} vs "
-            f"{b[0]:.2f} ± {b[1]:.2f} PRQ, gap {gap:+.2f}{clear}"
+            f"- {what}: **{verdict}** — {a[0]:.2f} ± {a[1]:.2f} vs {b[0]:.2f} ± {b[1]:.2f} PRQ; "
+            f"paired gap {statistics.fmean(values):+.2f} ({per_seed})"
         )
     return lines
 
@@ -218,6 +232,9 @@ def render(sweep: Path, out: Path) -> str:
         *category_table(runs),
         "",
         "## Which orderings of the paper hold here",
+        "",
+        "Rows of one seed share its 2D model, so each ordering is judged on the per-seed",
+        "differences (paired gap), not on the spread of the means.",
         "",
         *orderings(runs),
         "",

@@ -37,3 +37,24 @@ def test_miniature_sweep_end_to_end(tmp_path):
     assert all(0.0 <= float(r["prq"]) <= 100.0 for r in rows)
     assert (out / "prq_by_category_buol.png").stat().st_size > 1000
     assert (out / "prq_by_category.png").is_file()
+
+
+def test_orderings_compare_rows_seed_by_seed():
+    """A large seed spread shared by both rows (the 2D model) does not hide a consistent gap."""
+    from ablations.report import orderings, paired_gaps
+
+    runs = {
+        "buol": {0: {"prq": 14.0}, 1: {"prq": 9.0}},
+        "bu": {0: {"prq": 13.0}, 1: {"prq": 8.5}},
+        "td_pd_random": {0: {"prq": 15.0}, 1: {"prq": 8.0}},
+        "bu_3d": {0: {"prq": 12.0}},
+    }
+    assert paired_gaps(runs["buol"], runs["bu"]) == {0: 1.0, 1: 0.5}
+    assert paired_gaps(runs["bu"], runs["bu_3d"]) == {0: 1.0}  # seed 1 missing in bu_3d
+    lines = {line.split(":")[0][2:]: line for line in orderings(runs)}
+    helps = lines["occupancy-aware lifting helps (BUOL > BU)"]
+    assert "**holds in both seeds**" in helps and "paired gap +0.75" in helps
+    assert "seed 0: +1.00, seed 1: +0.50" in helps
+    assert "**mixed" in lines["bottom-up beats top-down (BU > TD-PD)"]
+    assert "**holds**" in lines["2D centers group better than 3D centers (BU > BU-3D)"]
+    assert "not measured (missing runs)" in lines["category-sorted beats random instance channels"]
