@@ -27,7 +27,7 @@ optimized_metric: test/prq
 # Training budget per stage (merged into the trainer config of that stage).
 # Default: about 15 minutes on 2 CPU cores for the synthetic benchmark (see README). The 2D
 # model learns from scratch: its thing categories only appear after ~4 epochs (val thing mIoU
-# 1.0 % after 2 epochs, 9.0 % after 8, measured), so most of the budget goes to the 2D stage,
+# 0.7 % after 2 epochs, 22.5 % after 8, measured), so most of the budget goes to the 2D stage,
 # which is cached and paid once per seed.
 budget:
   stage2d:
