@@ -51,19 +51,25 @@ def stage2d_key(cfg: DictConfig) -> str:
 
 
 @functools.lru_cache(maxsize=8)  # train_2d and train_3d both ask about ckpt_path
-def checkpoint_stage(path: str | Path) -> str:
-    """Which stage ('2d' or '3d') wrote a Lightning checkpoint; clear error if neither."""
+def checkpoint_info(path: str | Path) -> tuple[str, dict]:
+    """(stage '2d' or '3d', saved hyperparameters) of a buol Lightning checkpoint; clear error
+    if it was written by neither stage. Tensors are memory-mapped, not read."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means a broken file
         raise ValueError(f"checkpoint {path} cannot be read: {err}") from err
     stage = ckpt.get(STAGE_KEY)
     if stage not in {"2d", "3d"}:
         raise ValueError(f"checkpoint {path} was not written by buol's Stage2D or Stage3D")
-    return stage
+    return stage, dict(ckpt.get("hyper_parameters", {}))
+
+
+def checkpoint_stage(path: str | Path) -> str:
+    """Which stage ('2d' or '3d') wrote a Lightning checkpoint; clear error if neither."""
+    return checkpoint_info(path)[0]
 
 
 def _trainer(cfg: DictConfig, stage: str, output_dir: Path, logger, datamodule) -> L.Trainer:
@@ -157,8 +163,7 @@ def _frozen_2d(cfg: DictConfig, ckpt_2d: Path | None) -> dict:
     expected = model_spec(_container(cfg.model.stage2d.model))
     if ckpt_2d is not None:
         return {"model2d_checkpoint": str(ckpt_2d), "expected_model2d": expected}
-    ckpt = torch.load(cfg.ckpt_path, map_location="cpu", weights_only=True, mmap=True)
-    config = ckpt.get("hyper_parameters", {}).get("model2d_config")
+    config = checkpoint_info(cfg.ckpt_path)[1].get("model2d_config")
     if not config:
         raise ValueError(f"checkpoint {cfg.ckpt_path} does not record its model2d_config")
     return {"model2d_config": config, "expected_model2d": expected}

@@ -116,16 +116,20 @@ def surface_segments(
 
 
 def _unravel(flat: torch.Tensor, shape: torch.Size) -> torch.Tensor:
-    """(N,) int64 flat indices into an (X, Y, Z) volume -> (3, N) coordinates.
-
-    Shifts and masks replace the int64 divisions when Y and Z are powers of two (every grid
-    of the references), several times cheaper per voxel.
-    """
+    """(N,) int64 flat indices into an (X, Y, Z) volume -> (3, N) coordinates."""
     _, y, z = shape
-    if y & (y - 1) == 0 and z & (z - 1) == 0:
-        ybits, zbits = y.bit_length() - 1, z.bit_length() - 1
-        return torch.stack((flat >> (ybits + zbits), (flat >> zbits) & (y - 1), flat & (z - 1)))
-    return torch.stack((flat // (y * z), flat // z % y, flat % z))
+    rest, k = _divmod(flat, z)
+    i, j = _divmod(rest, y)
+    return torch.stack((i, j, k))
+
+
+def _divmod(x: torch.Tensor, d: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x // d, x % d) of a non-negative int64 tensor. A shift and a mask when d is a power of
+    two (every grid of the references), several times cheaper per element than int64 division.
+    """
+    if d & (d - 1) == 0:
+        return x >> (d.bit_length() - 1), x & (d - 1)
+    return x // d, x % d
 
 
 def _check_labels(
@@ -161,11 +165,8 @@ def _labelled_voxels(
     hit = rows.view(torch.uint8).amax(dim=1).nonzero().squeeze(1)
     gathered = rows.index_select(0, hit).view(-1)
     found = gathered.nonzero().squeeze(1)
-    if run & (run - 1) == 0:  # shifts instead of int64 divisions
-        shift = run.bit_length() - 1
-        flat = (hit.index_select(0, found >> shift) << shift) | (found & (run - 1))
-    else:
-        flat = hit.index_select(0, found // run) * run + found % run
+    row, col = _divmod(found, run)
+    flat = hit.index_select(0, row).mul_(run).add_(col)
     # The labels come from the compact copy of the hit runs, not from the whole volume again.
     values = [gathered.index_select(0, found)] + [
         None if vol is None else vol.reshape(-1).index_select(0, flat) for vol in others
