@@ -178,6 +178,9 @@ def train_3d(
     trainer = _trainer(cfg, "3d", output_dir, loggers, datamodule)
     resume = cfg.ckpt_path if cfg.ckpt_path and checkpoint_stage(cfg.ckpt_path) == "3d" else None
     trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
+    # What predict.py / eval.py load: weights only (the frozen 2D model included), also
+    # written by a fast_dev_run, which keeps no resumable checkpoint.
+    trainer.save_checkpoint(output_dir / "model3d.ckpt", weights_only=True)
     trainer.test(module, datamodule=datamodule)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("test/")}
     _finish_loggers(loggers)
