@@ -21,6 +21,8 @@ ckpt_2d: null
 ckpt_path: null
 # Reuse a cached 2D checkpoint trained with the same 2D config, data and seed.
 cache_2d: true
+# Seconds a run waits for another run training the same 2D model (it then reuses that model).
+cache_2d_lock_timeout: 86400
 # Value returned to Hydra sweepers.
 optimized_metric: test/prq
 
@@ -40,9 +42,11 @@ budget:
 
 hydra:
   run:
-    dir: ${paths.log_dir}/runs/${model.name}/${now:%Y-%m-%d_%H-%M-%S}
+    # Microseconds: two runs started in the same second get two folders (run() also refuses a
+    # folder that another live run holds).
+    dir: ${paths.log_dir}/runs/${model.name}/${now:%Y-%m-%d_%H-%M-%S_%f}
   sweep:
-    dir: ${paths.log_dir}/multiruns/${now:%Y-%m-%d_%H-%M-%S}
+    dir: ${paths.log_dir}/multiruns/${now:%Y-%m-%d_%H-%M-%S_%f}
     subdir: ${hydra.job.num}_${oc.select:row_name,${model.name}}_seed${seed}
   job:
     chdir: false

@@ -131,7 +131,10 @@ def test_2d_stage_is_reused_from_the_cache(tmp_path, data_root):
     )
     run(second)
     assert cached[0].stat().st_mtime_ns == mtime  # reused, not retrained
-    assert not (tmp_path / "two" / "run" / "model2d.ckpt").exists()
+    assert not (tmp_path / "two" / "run" / "checkpoints_2d").exists()
+    # Each run folder links the cached model instead of holding a second 50 MB copy.
+    for run_dir in (tmp_path / "one" / "run", tmp_path / "two" / "run"):
+        assert (run_dir / "model2d.ckpt").samefile(cached[0])
 
 
 def test_ckpt_path_resumes_the_2d_stage(tmp_path, data_root):

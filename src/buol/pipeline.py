@@ -5,12 +5,10 @@ Kept out of ``train.py`` so that tests and sweeps can call :func:`run` with a co
 
 from __future__ import annotations
 
+import contextlib
 import functools
-import hashlib
 import json
 import logging
-import os
-import shutil
 from pathlib import Path
 
 import hydra
@@ -19,35 +17,20 @@ import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import DictConfig, OmegaConf
 
+from buol import stage2d_cache
+from buol.atomic import file_lock
+from buol.checkpointing import AtomicCheckpointIO
 from buol.lit.frozen2d import model_spec
 from buol.lit.stage2d import STAGE_KEY
 from buol.lit.variants import check_combination
 from buol.report import format_table
+from buol.stage2d_cache import stage2d_key  # noqa: F401 - public name of this module before
 
 log = logging.getLogger("buol")
 
 
 def _container(node) -> dict:
     return OmegaConf.to_container(node, resolve=True)
-
-
-def stage2d_key(cfg: DictConfig) -> str:
-    """Hash of everything that determines the 2D checkpoint: 2D config, data, seed, budget."""
-    data = {k: v for k, v in _container(cfg.data).items() if k not in {"num_workers", "batch_size"}}
-    if isinstance(data.get("synthetic"), dict):  # generator processes do not change the data
-        from buol.data.synthetic.generate import VERSION
-
-        data["synthetic"] = {k: v for k, v in data["synthetic"].items() if k != "workers"}
-        data["synthetic"]["version"] = VERSION  # new generator bytes: a new 2D checkpoint
-    trainer = {k: v for k, v in _container(cfg.trainer).items() if k != "enable_progress_bar"}
-    payload = {
-        "stage2d": _container(cfg.model.stage2d),
-        "data": data,
-        "seed": cfg.seed,
-        "budget": _container(cfg.budget.stage2d),
-        "trainer": trainer,
-    }
-    return hashlib.sha1(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 @functools.lru_cache(maxsize=8)  # train_2d and train_3d both ask about ckpt_path
@@ -84,7 +67,12 @@ def _trainer(cfg: DictConfig, stage: str, output_dir: Path, logger, datamodule) 
         dirpath = output_dir / f"checkpoints_{stage}"
         callbacks.append(ModelCheckpoint(dirpath=dirpath, save_top_k=0, save_last=True))
     return hydra.utils.instantiate(
-        cfg.trainer, **budget, callbacks=callbacks, logger=logger, default_root_dir=str(output_dir)
+        cfg.trainer,
+        **budget,
+        callbacks=callbacks,
+        logger=logger,
+        default_root_dir=str(output_dir),
+        plugins=[AtomicCheckpointIO()],  # a kill during a save never truncates a checkpoint
     )
 
 
@@ -107,54 +95,68 @@ def _finish_loggers(loggers: list) -> None:
             experiment.finish()  # separate wandb runs per stage and per multirun job
 
 
-def _publish(src: Path, dst: Path) -> None:
-    """Copy a checkpoint to the cache atomically: a crash never leaves a truncated file."""
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_suffix(f".tmp{os.getpid()}")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
-
-
-def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path | None:
-    """Train (or reuse) the 2D model; returns the path of its checkpoint.
-
-    None when resuming the 3D stage: its checkpoint holds the frozen 2D model.
-    """
-    if cfg.ckpt_path and not cfg.ckpt_2d and checkpoint_stage(cfg.ckpt_path) == "3d":
-        log.info("resuming the 3D stage from %s with the 2D model it holds", cfg.ckpt_path)
-        return None
-    if cfg.ckpt_2d:
-        if checkpoint_stage(cfg.ckpt_2d) != "2d":
-            raise ValueError(f"ckpt_2d={cfg.ckpt_2d} is a 3D-stage checkpoint, not a 2D one")
-        return Path(cfg.ckpt_2d)
-    cached = Path(cfg.paths.cache_dir) / "stage2d" / stage2d_key(cfg) / "model2d.ckpt"
-    if cfg.cache_2d and cached.is_file() and not cfg.trainer.fast_dev_run:
-        log.info("reusing cached 2D checkpoint %s", cached)
-        return cached
-    if cfg.stage == "3d":
-        raise FileNotFoundError(
-            f"stage=3d needs a 2D checkpoint: none cached at {cached} for this 2D config; "
-            "run stage=2d first or pass ckpt_2d=PATH"
-        )
+def _fit_2d(cfg: DictConfig, datamodule, output_dir: Path, resume, model: Path) -> None:
+    """Train the 2D stage (resuming from ``resume`` when given) and save the frozen 2D model
+    to ``model``: weights only (a third of the size; resuming uses checkpoints_2d/last.ckpt,
+    which keeps the optimizer state), written atomically."""
     module = hydra.utils.instantiate(
         cfg.model.stage2d, model_config=model_spec(_container(cfg.model.stage2d.model))
     )
     loggers = _loggers(cfg, "2d")
     trainer = _trainer(cfg, "2d", output_dir, loggers, datamodule)
-    resume = cfg.ckpt_path if cfg.ckpt_path and checkpoint_stage(cfg.ckpt_path) == "2d" else None
     datamodule.volumes = False  # the 2D stage never reads the 3D targets
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
     finally:
         datamodule.volumes = True
     _finish_loggers(loggers)
-    # The frozen 2D model the 3D stage loads: weights only (a third of the size); resuming the
-    # 2D stage uses checkpoints_2d/last.ckpt, which keeps the optimizer state.
-    final = output_dir / "model2d.ckpt"
-    trainer.save_checkpoint(final, weights_only=True)
-    if cfg.cache_2d and not cfg.trainer.fast_dev_run:
-        _publish(final, cached)
-    return final
+    trainer.save_checkpoint(model, weights_only=True)
+
+
+def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path | None:
+    """Train (or reuse) the 2D model; returns the path of its checkpoint.
+
+    None when resuming the 3D stage: its checkpoint holds the frozen 2D model. With the cache
+    on, runs of the same 2D config hold the cache entry's lock while they look it up and train,
+    so concurrent runs train it once; an explicit 2D ``ckpt_path`` resumes even when the cache
+    holds a model (the cache entry is filled only when it has none).
+    """
+    stage = checkpoint_stage(cfg.ckpt_path) if cfg.ckpt_path else None
+    if stage == "3d" and not cfg.ckpt_2d:
+        log.info("resuming the 3D stage from %s with the 2D model it holds", cfg.ckpt_path)
+        return None
+    if cfg.ckpt_2d:
+        if stage == "2d":
+            raise ValueError(
+                f"ckpt_2d={cfg.ckpt_2d} and the 2D-stage ckpt_path={cfg.ckpt_path} contradict "
+                "each other: give ckpt_2d to use a trained 2D model, ckpt_path to resume one"
+            )
+        if checkpoint_stage(cfg.ckpt_2d) != "2d":
+            raise ValueError(f"ckpt_2d={cfg.ckpt_2d} is a 3D-stage checkpoint, not a 2D one")
+        return Path(cfg.ckpt_2d)
+    resume = cfg.ckpt_path if stage == "2d" else None
+    if not cfg.cache_2d or cfg.trainer.fast_dev_run:
+        _fit_2d(cfg, datamodule, output_dir, resume, output_dir / stage2d_cache.MODEL)
+        return output_dir / stage2d_cache.MODEL
+    cached = stage2d_cache.entry_path(cfg)
+    with stage2d_cache.claim(cached, cfg.cache_2d_lock_timeout):
+        found = stage2d_cache.lookup(cached)
+        if found is not None and resume is None:
+            log.info("reusing cached 2D checkpoint %s", cached)
+        elif found is None and cfg.stage == "3d":
+            raise FileNotFoundError(
+                f"stage=3d needs a 2D checkpoint: none cached at {cached} for this 2D config; "
+                "run stage=2d first or pass ckpt_2d=PATH"
+            )
+        elif found is not None:  # an explicit resume wins; the cached model stays as it is
+            log.info("ckpt_path=%s: resuming the 2D stage instead of reusing %s", resume, cached)
+            _fit_2d(cfg, datamodule, output_dir, resume, output_dir / stage2d_cache.MODEL)
+            return output_dir / stage2d_cache.MODEL
+        else:
+            _fit_2d(cfg, datamodule, output_dir, resume, cached)
+    if stage2d_cache.is_rank_zero():
+        stage2d_cache.link_into(output_dir, cached)
+    return cached
 
 
 def _frozen_2d(cfg: DictConfig, ckpt_2d: Path | None) -> dict:
@@ -196,6 +198,18 @@ def run(cfg: DictConfig) -> float | None:
     L.seed_everything(cfg.seed, workers=True)
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
+    # Two live runs never share a folder (logs and checkpoints would mix): the second one stops.
+    # Launched DDP ranks write into their rank zero's folder.
+    guard = (
+        file_lock(output_dir / ".run.lock", 0, what=f"the run folder {output_dir}")
+        if stage2d_cache.is_rank_zero()
+        else contextlib.nullcontext()
+    )
+    with guard:
+        return _run(cfg, output_dir)
+
+
+def _run(cfg: DictConfig, output_dir: Path) -> float | None:
     datamodule = hydra.utils.instantiate(cfg.data)
     ckpt_2d = train_2d(cfg, datamodule, output_dir)
     if cfg.stage == "2d":
