@@ -5,6 +5,7 @@ defaults:
   - _self_
   - paths: default
   - data: synthetic
+  - lengths: paper
   - model: buol
   - assignment: null
   - trainer: default

@@ -14,8 +14,11 @@ depth_min: 0.4
 depth_max: 6.0
 num_planes: 100
 plane_depth: 6.0
-truncation: 3.0
+# Lengths in metres from conf/lengths, converted to this grid (buol.geometry.lengths).
+truncation: ${buol.truncation:${lengths.truncation},${data.voxel_size}}  # voxels
 targets:
+  occupancy_dilation: ${buol.planes:${lengths.occupancy_dilation},${data.num_planes},${data.plane_depth}}
+  occupancy_mask_dilation: ${buol.planes:${lengths.occupancy_mask_dilation},${data.num_planes},${data.plane_depth}}
   instance_rule: buol
   small_instance_weight: 1.0  # configs/matterport.yaml: no small-instance weighting
   void_center_weight: false  # BUOL's Matterport loader skips class-0 segments

@@ -14,8 +14,11 @@ depth_min: 0.4
 depth_max: 6.0
 num_planes: 50
 plane_depth: 6.0
-truncation: 3.0
+# Lengths in metres from conf/lengths, converted to this grid (buol.geometry.lengths).
+truncation: ${buol.truncation:${lengths.truncation},${data.voxel_size}}  # voxels
 targets:
+  occupancy_dilation: ${buol.planes:${lengths.occupancy_dilation},${data.num_planes},${data.plane_depth}}
+  occupancy_mask_dilation: ${buol.planes:${lengths.occupancy_mask_dilation},${data.num_planes},${data.plane_depth}}
   instance_rule: buol  # buol: every visible thing; dahnert: > 200 px (at 320x240), at most 15
 limit_frames: null
 pin_memory: false

@@ -7,24 +7,33 @@ lifting:
   assignment: semantic
   grid_size: ${data.grid_size}
   voxel_size: ${data.voxel_size}
+  depth_min: ${data.depth_min}
+  depth_max: ${data.depth_max}
   num_planes: ${data.num_planes}
+  plane_depth: ${data.plane_depth}
+  # Lengths in metres from conf/lengths, converted to this grid (buol.geometry.lengths).
+  surface_band: ${buol.voxels:${lengths.surface_band},${data.voxel_size}}  # voxels
+  front_margin: ${buol.planes:${lengths.lift_front},${data.num_planes},${data.plane_depth}}
+  back_margin: ${buol.planes:${lengths.lift_back},${data.num_planes},${data.plane_depth}}
 model:
   _target_: buol.models.model3d.Model3D
   fusion: hadamard
-  region_kernel: 5
+  region_kernel: ${buol.kernel:${lengths.region_dilation},${data.voxel_size}}
+  truncation: ${data.truncation}
   # Log of the lifted 2D semantics added to the 3D semantic logits (a departure for the short
   # CPU schedules; experiment=front3d_paper turns it off).
   semantic_prior: true
 loss:
   _target_: buol.models.losses3d.Loss3D
   mask_kernel: ${..model.region_kernel}
+  truncation: ${data.truncation}
 grouping: centers2d
 # Lift the ground-truth 2D targets instead of the 2D model's predictions: the 3D stage's upper
 # bound (README, "Where the PRQ is lost").
 oracle2d: false
 grouping_options:
   surface_threshold: 1.5
-  fill_radius: 3
+  fill_radius: ${buol.voxels:${lengths.fill_radius},${data.voxel_size}}
 metric:
   _target_: buol.metrics.PanopticReconstructionQuality
   _partial_: true

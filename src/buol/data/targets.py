@@ -43,7 +43,7 @@ from buol.geometry import FrustumGrid
 if TYPE_CHECKING:
     from buol.data.readers import RawFrame
 
-REFERENCE_GRID = 256  # grid size the reference's voxel lengths (3D center sigma) refer to
+REFERENCE_VOXEL_SIZE = 0.03  # metres; voxel the reference's 3D center sigma is given in
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,11 @@ class TargetOptions:
         void_center_weight: center loss weight also on class-0 segment pixels (3D-Front yes,
             Matterport no).
         occupancy_margin: multi-plane loss mask depth beyond the deepest GT plane, metres.
-        center3d_sigma: 3D center Gaussian sigma, voxels at 256^3 (scaled by grid size).
+        occupancy_dilation, occupancy_mask_dilation: depth radii, planes, of the multi-plane
+            target's and loss mask's dilation (``multiplane_occupancy``; 1 and 2 at 6 cm planes,
+            the configs convert the metres of ``conf/lengths``).
+        center3d_sigma: 3D center Gaussian sigma, voxels of 3 cm (scaled by voxel size: 8
+            voxels = 0.24 m at any grid).
         band_radius: how far (voxels) instance labels spread from the labelled surface into the
             occupied band; None = truncation + 1.
         instance_slots: length K_max of ``instance_class`` (ids 1 .. K_max - 1).
@@ -80,6 +84,8 @@ class TargetOptions:
     small_instance_weight: float = 3.0
     void_center_weight: bool = True
     occupancy_margin: float = 0.6
+    occupancy_dilation: int = 1
+    occupancy_mask_dilation: int = 2
     center3d_sigma: float = 8.0
     band_radius: float | None = None
     instance_slots: int = 32
@@ -197,7 +203,8 @@ def build_sample(
     if mask is not None:
         frustum = frustum & torch.as_tensor(mask, dtype=torch.bool)
     sample["occupancy2d"], sample["occupancy2d_weight"] = multiplane_occupancy(
-        occupied, frustum, sample["depth"], grid, margin=opts.occupancy_margin
+        occupied, frustum, sample["depth"], grid, margin=opts.occupancy_margin,
+        dilation=opts.occupancy_dilation, mask_dilation=opts.occupancy_mask_dilation,
     )
     if volumes:
         sample |= _targets_3d(frame, grid, kept, centers, df, occupied, opts)
@@ -215,7 +222,7 @@ def _targets_3d(frame, grid, kept, centers, df, occupied, opts) -> dict:
     flat[where[~is_in(semantic3d.view(-1)[where], opts.class_table.things)]] = 0  # stuff: id 0
     radius = grid.truncation + 1 if opts.band_radius is None else opts.band_radius
     members = instance_band(instance3d, semantic3d > 0, occupied, radius=radius)
-    sigma3d = opts.center3d_sigma * grid.grid_size / REFERENCE_GRID
+    sigma3d = opts.center3d_sigma * REFERENCE_VOXEL_SIZE / grid.voxel_size
     instance_class = torch.zeros(opts.instance_slots, dtype=torch.int64)
     instance_class[1 : len(categories) + 1] = categories
     return {

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from buol.classes import CEILING, FLOOR, NUM_LOGITS, WALL, is_in
-from buol.geometry import FrustumGrid
+from buol.geometry import FrustumGrid, lengths
 
 REFERENCE_PIXELS = 320 * 240  # image area the reference's pixel thresholds refer to
 THINGS = tuple(range(1, 10))
@@ -207,14 +207,18 @@ def panoptic_targets_2d(
     }
 
 
-def dilate(volume: torch.Tensor, size: int) -> torch.Tensor:
-    """(D, H, W) bool dilation with an odd size^3 cube (cells outside the volume are empty).
+def dilate(volume: torch.Tensor, size: int | tuple[int, int, int]) -> torch.Tensor:
+    """(D, H, W) bool dilation with an odd box (cells outside the volume are empty).
 
-    Separable: per axis, (size - 1) / 2 one-cell shifts OR-ed in; bool ops beat max_pool3d.
+    ``size``: one odd edge for a cube, or three odd edges (D, H, W). Separable: per axis,
+    (edge - 1) / 2 one-cell shifts OR-ed in; bool ops beat max_pool3d.
     """
+    sizes = (size,) * 3 if isinstance(size, int) else tuple(size)
+    if len(sizes) != 3 or any(e < 1 or e % 2 != 1 for e in sizes):
+        raise ValueError(f"dilation size must be odd and positive (one or three), got {size}")
     out = volume.clone()
-    for axis in range(3):
-        for _ in range(size // 2):
+    for axis, edge in enumerate(sizes):
+        for _ in range(edge // 2):
             grown = out.clone()
             n = out.shape[axis]
             grown.narrow(axis, 1, n - 1).logical_or_(out.narrow(axis, 0, n - 1))
@@ -230,21 +234,29 @@ def multiplane_occupancy(
     grid: FrustumGrid,
     *,
     margin: float = 0.6,
+    dilation: int = 1,
+    mask_dilation: int = 2,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Multi-plane occupancy target and its loss mask (BUOL's ``gen_occ2d_tg``).
 
     Cell [plane, v, u] is 1 when any frustum voxel with a valid projection onto pixel (u, v) in
     that depth plane is occupied (the reference writes voxel by voxel and keeps the last write;
-    the maximum is its deterministic version), then dilated 3 x 3 x 3. The loss mask holds the
+    the maximum is its deterministic version), then dilated by ``dilation`` planes in depth and
+    1 pixel in the image (the reference's 3 x 3 x 3 at 6 cm planes). The loss mask holds the
     planes strictly behind the GT depth plane of valid-depth pixels and in front of
-    (deepest GT depth plane in the image + ``margin``), dilated 5 x 5 x 5.
+    (deepest GT depth plane in the image + ``margin``), dilated by ``mask_dilation`` planes and
+    2 pixels (the reference's 5 x 5 x 5). The pixel radii are those of the reference's lifting
+    image; they are image lengths, not metres, and are not rescaled.
 
     Args:
         occupied: (G, G, G) bool, GT distance < truncation.
         frustum: (G, G, G) bool voxels allowed to contribute.
         depth: (h, w) float32 GT depth at the grid's image size, metres (0 = invalid).
         grid: the frustum grid (intrinsics at (h, w), M = ``grid.num_planes``).
-        margin: metres behind the deepest depth plane (reference: 10 planes of 6 cm).
+        margin: metres behind the deepest depth plane (reference: 10 planes of 6 cm),
+            converted with ``buol.geometry.lengths.planes``.
+        dilation, mask_dilation: depth radii in planes (reference 1 and 2 at 6 cm planes;
+            the configs convert 0.06 m and 0.12 m).
 
     Returns:
         (M, h, w) float32 target and (M, h, w) float32 loss mask.
@@ -254,13 +266,14 @@ def multiplane_occupancy(
     hit = (occupied.reshape(-1) & frustum.reshape(-1))[proj.voxel]
     cells = torch.zeros(m * h * w, dtype=torch.bool)
     cells[proj.plane[hit] * (h * w) + proj.pixel[hit]] = True
-    target = dilate(cells.view(m, h, w), 3).float()
+    target = dilate(cells.view(m, h, w), (2 * dilation + 1, 3, 3)).float()
 
     valid = depth > 0
     planes = torch.arange(m).view(m, 1, 1)
     mask = torch.zeros(m, h, w, dtype=torch.bool)
     if valid.any():
         surface = grid.plane_index(depth)
-        limit = int(surface[valid].max()) + round(margin * m / grid.plane_depth)
-        mask = dilate((planes > surface) & (planes < limit) & valid, 5)
+        limit = int(surface[valid].max()) + lengths.planes(margin, m, grid.plane_depth,
+                                                           minimum=0)
+        mask = dilate((planes > surface) & (planes < limit) & valid, (2 * mask_dilation + 1, 5, 5))
     return target, mask.float()

@@ -1,5 +1,6 @@
 """Camera intrinsics and the voxel grid of the camera frustum."""
 
+from buol.geometry import lengths  # registers the config resolvers (buol.voxels, ...)
 from buol.geometry.camera import FRONT3D_INTRINSICS, Intrinsics
 from buol.geometry.frustum import FrustumGrid, VoxelProjection, paper_grid, scaled_grid
 
@@ -9,5 +10,6 @@ __all__ = [
     "Intrinsics",
     "VoxelProjection",
     "paper_grid",
+    "lengths",
     "scaled_grid",
 ]

@@ -1,7 +1,10 @@
 """3D losses of BUOL and its baselines (buol-official-code.md §9.2).
 
-W = frustum_mask ∩ (lifted mask dilated by ``mask_kernel``) is the official weight mask,
-O = ``occupancy3d`` the GT occupancy (TDF < truncation). Every term is normalised per frame
+W = frustum_mask ∩ (lifted mask dilated by ``mask_kernel``) is the weight mask, O =
+``occupancy3d`` the GT occupancy (TDF < truncation). The official W is the 5^3 dilation of all
+sparse sites, padding sites (a 5^3 neighbourhood of the lifted voxels) included, about a 9^3
+dilation of the lifted voxels at 3 cm; the configs give the same 0.12 m radius at every grid
+(``conf/lengths``). Every term is normalised per frame
 (sum over its voxels / its count) and averaged over the batch, which equals the official
 batch-1-per-GPU training; a frame with no voxel in a term's region contributes 0, never NaN.
 
@@ -78,8 +81,8 @@ class Loss3D(nn.Module):
     Args:
         occupancy_weight, semantic_weight, offset_weight, geometry_weight, center_weight,
             instance_weight: loss weights (official 10, 1, 0.01, 1, 200; TD-PD 1).
-        mask_kernel: dilation of the lifted mask for W (official 5); use the model's
-            ``region_kernel``.
+        mask_kernel: dilation of the lifted mask for W (about 9 in the official code at 3 cm,
+            see the module docstring); use the model's ``region_kernel``.
         truncation: TDF truncation in voxels; the geometry target is clipped to [0, truncation].
         offset_key: offset target key, ``"offset3d"`` (BU / BUOL: 2D-center pixels + depth
             voxels) or ``"offset3d_voxel"`` (BU-3D: to the 3D instance mean).
@@ -95,7 +98,7 @@ class Loss3D(nn.Module):
         geometry_weight: float = 1.0,
         center_weight: float = 200.0,
         instance_weight: float = 1.0,
-        mask_kernel: int = 5,
+        mask_kernel: int = 9,
         truncation: float = 3.0,
         offset_key: str = "offset3d",
         ignore_index: int = -100,

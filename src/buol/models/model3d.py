@@ -101,9 +101,11 @@ class Model3D(nn.Module):
         head_kernel: None for linear 1^3 heads, else the hidden conv kernel of each head.
         norm: ``"batch"`` or ``"instance"`` (official).
         dropout: ASPP dropout.
-        region_kernel: dilation of ``lifted["mask"]`` bounding the outputs; None keeps every
-            voxel.
-        truncation: TDF truncation in voxels, the geometry value outside the region.
+        region_kernel: dilation of ``lifted["mask"]`` bounding the outputs (about 9 in the
+            official code at 3 cm, see ``losses3d``; the configs convert the 0.12 m radius of
+            ``conf/lengths``); None keeps every voxel.
+        truncation: TDF truncation in voxels, the geometry value outside the region (the
+            configs pass ``data.truncation``).
         semantic_prior: add log of the lifted 2D semantics (average-pooled to the decoder's
             stride) to the semantic logits, so the network learns a correction of the lifted
             semantics instead of having to learn to copy them. Not in the paper: the short CPU
@@ -129,7 +131,7 @@ class Model3D(nn.Module):
         head_kernel: int | None = None,
         norm: Norm = "batch",
         dropout: float = 0.5,
-        region_kernel: int | None = 5,
+        region_kernel: int | None = 9,
         truncation: float = 3.0,
         semantic_prior: bool = False,
         channels_last: bool = True,
