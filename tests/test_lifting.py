@@ -86,7 +86,8 @@ def _naive_lift(mode: str, inputs, ks, channel_of_id=None, far="frustum", front=
     soft = inputs["semantic2d"].softmax(1).double().numpy()
     occ = inputs["occupancy2d"].sigmoid().double().numpy() if mode == "occupancy" else None
     out = {"semantic": np.zeros((b, C, G**3)), "depth_code": np.zeros((b, 2, G**3)),
-           "occupancy": np.zeros((b, G**3)), "mask": np.zeros((b, G**3), bool)}
+           "occupancy": np.zeros((b, G**3)), "mask": np.zeros((b, G**3), bool),
+           "band": np.zeros((b, G**3), bool)}
     if channel_of_id is not None:
         out["instance"] = np.zeros((b, 17, G**3))
     for f in range(b):
@@ -103,6 +104,7 @@ def _naive_lift(mode: str, inputs, ks, channel_of_id=None, far="frustum", front=
             if not inside:
                 continue
             out["mask"][f, flat] = True
+            out["band"][f, flat] = abs(z - d) <= band * VOXEL  # the semantic prior's region
             out["semantic"][f, :, flat] = soft[f, :, pv, pu]
             offset = (plane - d_plane) * 6.0 / M if plane_code else z - d
             out["depth_code"][f, :, flat] = (np.sign(offset), abs(offset))
@@ -120,7 +122,8 @@ def _compare(lifted, naive, keys):
     assert naive["mask"].sum() > 200, "test region too small to mean anything"
     for key in keys:
         got = lifted[key].reshape(b, -1, G**3).double().numpy()
-        np.testing.assert_allclose(got.squeeze(1) if key == "occupancy" else got, naive[key],
+        np.testing.assert_allclose(got.squeeze(1) if key in ("occupancy", "band") else got,
+                                   naive[key],
                                    atol=1e-5, err_msg=key)
 
 
@@ -130,8 +133,9 @@ def test_occupancy_mode_to_frustum_end_matches_loop(plane_code):
     lift = Lifting(mode="occupancy", far_bound="frustum", plane_depth_code=plane_code, **GRID_KW)
     lifted = lift(intrinsic=torch.stack([_matrix(K0), _matrix(K1)]), **inputs)
     naive = _naive_lift("occupancy", inputs, [K0, K1], plane_code=plane_code)
-    _compare(lifted, naive, ("semantic", "occupancy", "depth_code"))
-    assert set(lifted) == {"semantic", "occupancy", "depth_code", "mask"}
+    _compare(lifted, naive, ("semantic", "occupancy", "depth_code", "band"))
+    assert set(lifted) == {"semantic", "occupancy", "depth_code", "mask", "band"}
+    assert 0 < naive["band"].sum() < naive["mask"].sum()
     assert lifted["semantic"].shape == (2, C, G, G, G) and lifted["mask"].dtype == torch.bool
 
 

@@ -47,11 +47,14 @@ class Lifting(nn.Module):
             (see ``FrustumGrid``; voxel_size and depths in metres).
         front_margin: occupancy mode, planes lifted in front of the predicted depth's plane
             (p > plane(d) - front_margin; 3 in the official code, 1 gives the paper's z >= d).
-        back_margin: occupancy mode, planes lifted behind the room bound.
+        back_margin: occupancy mode, planes lifted behind the room bound (5 official).
         far_bound: occupancy mode, ``"room"`` (official, default; frames without any layout
             pixel lift almost nothing, as in the official code) or ``"frustum"``.
         layout_classes: categories of the room layout for ``far_bound="room"``.
-        surface_band: surface/instance modes, half-width of the band, voxels (3, Dahnert).
+        surface_band: surface/instance modes, half-width of the band, voxels (3, Dahnert);
+            in the occupancy mode it bounds the ``band`` output (the semantic prior's region).
+            The margins and the band are counts of the grid in use; the configs convert the
+            paper's metres (0.18 m, 0.30 m, 0.09 m) with ``buol.geometry.lengths``.
         num_channels: K instance channels of the instance mode (16); output has K + 1.
         assignment: ``"semantic"`` (deterministic semantic channels; occupancy and surface
             modes) or, for the instance mode, ``"random"`` / ``"category"`` instance channels;
@@ -160,7 +163,10 @@ class Lifting(nn.Module):
             Dict per the design contract: ``semantic`` (B, C, G, G, G), ``occupancy``
             (B, 1, G, G, G), ``depth_code`` (B, 2, G, G, G) sign and |z - d| in metres,
             ``instance`` (B, K + 1, G, G, G) one-hot and ``instance_channel`` (B, N + 1) int64
-            channel of each instance id (0 = dropped or absent), ``mask`` (B, G, G, G) bool.
+            channel of each instance id (0 = dropped or absent), ``mask`` (B, G, G, G) bool,
+            ``band`` (B, G, G, G) bool: the lifted voxels within ``surface_band`` of the
+            predicted depth (the visible band; equal to ``mask`` in the surface and instance
+            modes), where the 3D model's semantic prior may read the lifted semantics.
         """
         depth = _check_depth(depth)
         b, h, w = depth.shape
@@ -228,6 +234,12 @@ class Lifting(nn.Module):
                                 "plane": proj.plane[chosen], "depth": proj.depth[chosen]}
         return per_frame
 
+    def _band(self, depth: torch.Tensor, predicted: torch.Tensor) -> torch.Tensor:
+        """(S,) bool: lifted voxels within the surface band of the predicted depth (metres)."""
+        if self.mode != "occupancy":
+            return torch.ones_like(depth, dtype=torch.bool)  # the band is the lifted region
+        return (depth - predicted).abs() <= self.surface_band * self.grid_kwargs["voxel_size"]
+
     @property
     def _plane_depth(self) -> float:
         return self.grid_kwargs["plane_depth"]
@@ -242,7 +254,8 @@ class Lifting(nn.Module):
         g = self.grid_kwargs["grid_size"]
         hw, device = flat_depth.shape[1], flat_depth.device
         new = {"depth_code": torch.zeros(b, 2, g**3, device=device),
-               "mask": torch.zeros(b, g**3, dtype=torch.bool, device=device)}
+               "mask": torch.zeros(b, g**3, dtype=torch.bool, device=device),
+               "band": torch.zeros(b, g**3, dtype=torch.bool, device=device)}
         if "semantic" in maps:
             new["semantic"] = flat_depth.new_zeros(b, maps["semantic"].shape[1], g**3,
                                                    dtype=maps["semantic"].dtype)
@@ -268,8 +281,9 @@ class Lifting(nn.Module):
                 channel = maps["channel"][f].index_select(0, pixel)
                 new["instance"][f].view(-1).index_fill_(0, channel * g**3 + voxel, 1.0)
             new["mask"][f].index_fill_(0, voxel, True)
+            new["band"][f].index_fill_(0, voxel[self._band(sel["depth"], predicted)], True)
         out = {key: value.view(b, -1, g, g, g) for key, value in new.items()}
-        out["mask"] = out["mask"][:, 0]
+        out["mask"], out["band"] = out["mask"][:, 0], out["band"][:, 0]
         if "channel" in maps:
             out["instance_channel"] = maps["instance_channel"]
         return out

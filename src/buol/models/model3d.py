@@ -111,6 +111,11 @@ class Model3D(nn.Module):
             semantics instead of having to learn to copy them. Not in the paper: the short CPU
             schedules need it (without it the 3D stage predicted no thing voxel after one
             epoch, measured); off at paper scale. Ignored when nothing semantic is lifted.
+        prior_region: where the prior reads the lifted semantics: ``"band"`` (default) only
+            within the visible band of the predicted depth (``lifted["band"]``, the same
+            physical band for every variant), so BUOL's occupancy-aware region does not paint
+            the visible 2D class onto the occluded voxels behind it; ``"lifted"`` the whole
+            lifted region (the earlier behaviour, for the A/B measurement in the README).
         channels_last: run the convolutions in NDHWC layout (a training step is ~1.2x faster
             on CPU, ``benchmarks/model3d.py``); outputs are in the default layout either way.
     """
@@ -134,10 +139,13 @@ class Model3D(nn.Module):
         region_kernel: int | None = 9,
         truncation: float = 3.0,
         semantic_prior: bool = False,
+        prior_region: Literal["band", "lifted"] = "band",
         channels_last: bool = True,
     ) -> None:
         super().__init__()
-        self.semantic_prior = semantic_prior
+        if prior_region not in ("band", "lifted"):
+            raise ValueError(f"prior_region must be 'band' or 'lifted', got {prior_region!r}")
+        self.semantic_prior, self.prior_region = semantic_prior, prior_region
         if fusion == "instance" and not instance_channels:
             raise ValueError("fusion='instance' (TD-PD) needs instance_channels = K + 1")
         self.fusion = fusion
@@ -217,8 +225,13 @@ class Model3D(nn.Module):
             # float32 (bf16 under autocast) in the default layout for the losses and grouping
             coarse |= {key: x.float().contiguous() for key, x in heads.items()}
         if self.semantic_prior and "semantic" in lifted:
+            semantic = lifted["semantic"]
+            if self.prior_region == "band":
+                if "band" not in lifted:
+                    raise ValueError("prior_region='band' needs lifted['band'] (Lifting output)")
+                semantic = semantic * lifted["band"][:, None]
             coarse["semantic3d"] = coarse["semantic3d"] + _log_prior(
-                lifted["semantic"], coarse["semantic3d"].shape[2:]
+                semantic, coarse["semantic3d"].shape[2:]
             )
         if not (dense if dense is not None else not self.training):
             return coarse
