@@ -1,0 +1,1 @@
+"""Diagnostics computed from ground truth alone (``python -m buol.diagnostics.scale``)."""
