@@ -39,6 +39,7 @@ model:
       aspp_rates: [3, 6, 9]
       decoder_kernel: 5
       norm: instance
+      stem_block: residual  # the official stem: a BasicBlock per branch, 16 + 16 channels
       semantic_prior: false
     grouping_options:
       surface_threshold: 1.5

@@ -23,6 +23,9 @@ model:
   # Log of the lifted 2D semantics added to the 3D semantic logits (a departure for the short
   # CPU schedules; experiment=front3d_paper turns it off).
   semantic_prior: true
+  # ... read only in the visible band of the predicted depth (the same for every variant), so
+  # BUOL's occupancy-aware region does not paint the visible class onto occluded voxels.
+  prior_region: band
 loss:
   _target_: buol.models.losses3d.Loss3D
   mask_kernel: ${..model.region_kernel}

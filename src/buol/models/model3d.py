@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from buol.classes import NUM_LOGITS
-from buol.models.blocks3d import ConvNormReLU, Decoder3d, Heads3d, Norm, ResNet3d
+from buol.models.blocks3d import BasicBlock3d, ConvNormReLU, Decoder3d, Heads3d, Norm, ResNet3d
 from buol.models.ops3d import dilate, upsample
 
 Fusion = Literal["hadamard", "concat", "instance"]
@@ -39,32 +39,40 @@ PAPER_SCALE: dict[str, Any] = {
     "decoder_kernel": 5,
     "head_kernel": 5,
     "norm": "instance",
+    "stem_block": "residual",
 }
 
 
 class Stem3d(nn.Module):
-    """Stride-2 Conv-norm-ReLU branches fused into ``channels`` features at half the grid.
+    """Stride-2 branches fused into ``channels`` features at half the grid.
 
     Args:
         fusion: ``"hadamard"``, ``"concat"`` or ``"instance"`` (module docstring).
         main_channels: channels of the main input (13 semantic or K + 1 instance channels).
         channels: output width (even); each branch has ``channels // 2``.
         norm: normalisation.
+        block: ``"conv"``, one Conv-norm-ReLU per branch (the paper's "Conv"), or
+            ``"residual"``, one stride-2 ``BasicBlock3d`` per branch (the official code's stem,
+            16 + 16 channels with instance norm at ``stem_channels=32``).
     """
 
-    def __init__(self, *, fusion: Fusion, main_channels: int, channels: int, norm: Norm) -> None:
+    def __init__(self, *, fusion: Fusion, main_channels: int, channels: int, norm: Norm,
+                 block: Literal["conv", "residual"] = "conv") -> None:
         super().__init__()
         if fusion not in FUSION_KEYS:
             raise ValueError(f"unknown fusion {fusion!r}; expected one of {sorted(FUSION_KEYS)}")
         if channels % 2:
             raise ValueError(f"stem_channels must be even (two branches), got {channels}")
+        if block not in ("conv", "residual"):
+            raise ValueError(f"stem_block must be 'conv' or 'residual', got {block!r}")
         half = channels // 2
         self.fusion = fusion
-        self.main = ConvNormReLU(main_channels, half, stride=2, norm=norm)
-        self.depth = ConvNormReLU(2, half, stride=2, norm=norm)
+        layer = ConvNormReLU if block == "conv" else BasicBlock3d
+        self.main = layer(main_channels, half, stride=2, norm=norm)
+        self.depth = layer(2, half, stride=2, norm=norm)
         self.occupancy = None
         if fusion == "hadamard":
-            self.occupancy = ConvNormReLU(1, half, stride=2, norm=norm)
+            self.occupancy = layer(1, half, stride=2, norm=norm)
 
     def forward(self, lifted: dict[str, Tensor]) -> Tensor:
         """lifted: the dict of docs/design.md (validated by ``Model3D``); returns (B, channels)."""
@@ -93,6 +101,7 @@ class Model3D(nn.Module):
             width of the ``instance3d`` head); None for the bottom-up variants.
         center_head: add the ``center3d`` head (BU-3D).
         stem_channels: stem output width (even).
+        stem_block: ``"conv"`` or ``"residual"`` (official) branches, see ``Stem3d``.
         encoder_channels: res2..res5 widths.
         decoder_channels: widths of the semantic, instance and geometry decoders and heads.
         skip_channels: projection widths of the res4, res3, res2 skips.
@@ -128,6 +137,7 @@ class Model3D(nn.Module):
         instance_channels: int | None = None,
         center_head: bool = False,
         stem_channels: int = 16,
+        stem_block: Literal["conv", "residual"] = "conv",
         encoder_channels: tuple[int, int, int, int] = (16, 32, 48, 64),
         decoder_channels: tuple[int, int, int] = (16, 16, 16),
         skip_channels: tuple[int, int, int] = (16, 16, 16),
@@ -154,7 +164,8 @@ class Model3D(nn.Module):
         self.region_kernel = region_kernel
         main_channels = instance_channels if fusion == "instance" else num_classes
         self.stem = Stem3d(
-            fusion=fusion, main_channels=main_channels, channels=stem_channels, norm=norm
+            fusion=fusion, main_channels=main_channels, channels=stem_channels, norm=norm,
+            block=stem_block,
         )
         self.encoder = ResNet3d(stem_channels, channels=encoder_channels, norm=norm)
         skip_in = (encoder_channels[2], encoder_channels[1], encoder_channels[0])
