@@ -26,6 +26,14 @@ cache_2d: true
 cache_2d_lock_timeout: 86400
 # Value returned to Hydra sweepers.
 optimized_metric: test/prq
+# checkpoints_<stage>/last.ckpt, rewritten atomically (buol.checkpointing.ResumableCheckpoint)
+# every N optimizer steps and/or every M epochs (null: never), at the end of training, and on
+# SIGTERM / SIGINT (then the run exits). A run folder holding one resumes from it by itself.
+checkpoint:
+  every_n_train_steps: 1000
+  every_n_epochs: 1
+# Extra Lightning callbacks of both stages: name -> {_target_: ..., ...}.
+callbacks: {}
 
 # Training budget per stage (merged into the trainer config of that stage).
 # Default: about 15 minutes on 2 CPU cores for the synthetic benchmark (see README). The 2D

@@ -9,17 +9,18 @@ import contextlib
 import functools
 import json
 import logging
+import signal
 from pathlib import Path
 
 import hydra
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
 from buol import stage2d_cache
 from buol.atomic import file_lock
-from buol.checkpointing import AtomicCheckpointIO
+from buol.checkpointing import AtomicCheckpointIO, Preempted, ResumableCheckpoint
 from buol.lit.frozen2d import model_spec
 from buol.lit.stage2d import STAGE_KEY
 from buol.lit.variants import check_combination
@@ -60,20 +61,41 @@ def _trainer(cfg: DictConfig, stage: str, output_dir: Path, logger, datamodule) 
     # The two stages may use different batch sizes (paper: 32 for 2D, 8 for 3D).
     datamodule.batch_size = budget.pop("batch_size", None) or cfg.data.batch_size
     # One resumable checkpoint per stage, last.ckpt (with optimizer state: 155 MB for the default
-    # 2D model), not a second copy per epoch. A fast_dev_run cannot be resumed, so it writes
-    # none, as Lightning documents for that mode.
-    callbacks = []
+    # 2D model), rewritten atomically, not a second copy per epoch. A fast_dev_run cannot be
+    # resumed, so it writes none, as Lightning documents for that mode.
+    callbacks = [hydra.utils.instantiate(c) for c in (cfg.get("callbacks") or {}).values()]
     if not cfg.trainer.get("fast_dev_run"):
         dirpath = output_dir / f"checkpoints_{stage}"
-        callbacks.append(ModelCheckpoint(dirpath=dirpath, save_top_k=0, save_last=True))
+        options = _container(cfg.checkpoint) if cfg.get("checkpoint") else {}
+        callbacks.insert(0, ResumableCheckpoint(dirpath, seed=cfg.seed, **options))
     return hydra.utils.instantiate(
         cfg.trainer,
         **budget,
         callbacks=callbacks,
         logger=logger,
         default_root_dir=str(output_dir),
+        enable_checkpointing=False,  # no extra Lightning ModelCheckpoint; see ResumableCheckpoint
         plugins=[AtomicCheckpointIO()],  # a kill during a save never truncates a checkpoint
     )
+
+
+def _resume_path(cfg: DictConfig, stage: str, output_dir: Path) -> str | None:
+    """The checkpoint a stage resumes from: ``ckpt_path`` when it is of this stage, else the
+    run folder's own ``checkpoints_<stage>/last.ckpt`` (a requeued or restarted job)."""
+    if cfg.ckpt_path:
+        return cfg.ckpt_path if checkpoint_stage(cfg.ckpt_path) == stage else None
+    last = output_dir / f"checkpoints_{stage}" / "last.ckpt"
+    if last.is_file() and not cfg.trainer.get("fast_dev_run"):
+        log.info("resuming the %s stage from this run folder's %s", stage.upper(), last)
+        return str(last)
+    return None
+
+
+def _fit(trainer: L.Trainer, module, datamodule, resume: str | None) -> None:
+    try:
+        trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
+    except SIGTERMException as err:  # Lightning's exit on SIGTERM has status 0 ("success")
+        raise Preempted(128 + signal.SIGTERM) from err
 
 
 def _loggers(cfg: DictConfig, stage: str) -> list:
@@ -106,7 +128,7 @@ def _fit_2d(cfg: DictConfig, datamodule, output_dir: Path, resume, model: Path) 
     trainer = _trainer(cfg, "2d", output_dir, loggers, datamodule)
     datamodule.volumes = False  # the 2D stage never reads the 3D targets
     try:
-        trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
+        _fit(trainer, module, datamodule, resume)
     finally:
         datamodule.volumes = True
     _finish_loggers(loggers)
@@ -134,14 +156,15 @@ def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path | None:
         if checkpoint_stage(cfg.ckpt_2d) != "2d":
             raise ValueError(f"ckpt_2d={cfg.ckpt_2d} is a 3D-stage checkpoint, not a 2D one")
         return Path(cfg.ckpt_2d)
-    resume = cfg.ckpt_path if stage == "2d" else None
+    explicit = cfg.ckpt_path if stage == "2d" else None
+    resume = _resume_path(cfg, "2d", output_dir)
     if not cfg.cache_2d or cfg.trainer.fast_dev_run:
         _fit_2d(cfg, datamodule, output_dir, resume, output_dir / stage2d_cache.MODEL)
         return output_dir / stage2d_cache.MODEL
     cached = stage2d_cache.entry_path(cfg)
     with stage2d_cache.claim(cached, cfg.cache_2d_lock_timeout):
         found = stage2d_cache.lookup(cached)
-        if found is not None and resume is None:
+        if found is not None and explicit is None:
             log.info("reusing cached 2D checkpoint %s", cached)
         elif found is None and cfg.stage == "3d":
             raise FileNotFoundError(
@@ -178,8 +201,7 @@ def train_3d(
     module = hydra.utils.instantiate(cfg.model.stage3d, **_frozen_2d(cfg, ckpt_2d))
     loggers = _loggers(cfg, "3d")
     trainer = _trainer(cfg, "3d", output_dir, loggers, datamodule)
-    resume = cfg.ckpt_path if cfg.ckpt_path and checkpoint_stage(cfg.ckpt_path) == "3d" else None
-    trainer.fit(module, datamodule=datamodule, ckpt_path=resume)
+    _fit(trainer, module, datamodule, _resume_path(cfg, "3d", output_dir))
     # What predict.py / eval.py load: weights only (the frozen 2D model included), also
     # written by a fast_dev_run, which keeps no resumable checkpoint.
     trainer.save_checkpoint(output_dir / "model3d.ckpt", weights_only=True)

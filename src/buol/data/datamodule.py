@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from buol.classes import ClassTable, class_table
 from buol.data import front3d
 from buol.data.dataset import FrameDataset
 from buol.data.dataset_root import read_dataset_info
+from buol.data.sampler import EpochPermutation, ignore_stop_signals
 from buol.data.targets import TargetOptions
 from buol.geometry import FRONT3D_INTRINSICS, FrustumGrid
 
@@ -82,6 +84,7 @@ class BuolDataModule(L.LightningDataModule):
         self.datasets: dict[str, FrameDataset] = {}
         # False while the 2D stage trains: samples without the 3D targets (see build_sample).
         self.volumes = True
+        self._resume: dict | None = None  # training position restored from a checkpoint
 
     @property
     def class_table(self) -> ClassTable:
@@ -127,11 +130,46 @@ class BuolDataModule(L.LightningDataModule):
         if split not in self.datasets:
             self.setup({"train": "fit", "val": "validate"}.get(split, "test"))
         self.datasets[split].volumes = self.volumes
+        sampler, trainer = None, self.trainer
+        if shuffle and (trainer is None or trainer.world_size == 1):
+            sampler, shuffle = self._train_order(len(self.datasets[split])), False
         return DataLoader(
             self.datasets[split], batch_size=self.batch_size, shuffle=shuffle,
-            num_workers=self.num_workers, persistent_workers=self.num_workers > 0,
-            pin_memory=self.pin_memory,
+            sampler=sampler, num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0, pin_memory=self.pin_memory,
+            worker_init_fn=ignore_stop_signals if self.num_workers > 0 else None,
         )
+
+    def _train_order(self, size: int) -> EpochPermutation:
+        """The training order, continued where a resumed checkpoint stopped (one process; with
+        DDP, Lightning's DistributedSampler is seeded per epoch too, but a resumed epoch
+        restarts its order)."""
+        order = EpochPermutation(size, seed=int(os.environ.get("PL_GLOBAL_SEED", 0)))
+        resume, self._resume = self._resume, None
+        if resume:
+            if resume["epoch_done"]:
+                order.resume(resume["epoch"] + 1, 0)
+            else:
+                order.resume(resume["epoch"], resume["samples"])
+        elif self.trainer is not None:
+            order.set_epoch(self.trainer.current_epoch)
+        return order
+
+    def state_dict(self) -> dict:
+        """Position in the training order, saved in checkpoints: epoch, samples trained on in it,
+        whether it is complete."""
+        trainer = self.trainer
+        if trainer is None or trainer.state.fn != "fit":
+            return {}
+        progress = trainer.fit_loop.epoch_loop.batch_progress
+        return {
+            "epoch": trainer.current_epoch,
+            "samples": progress.current.processed * self.batch_size,
+            "epoch_done": bool(progress.is_last_batch),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self._resume = dict(state) or None
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)

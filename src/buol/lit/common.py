@@ -60,4 +60,26 @@ def build_optimizers(
     if func is torch.optim.lr_scheduler.PolynomialLR and "total_iters" not in keywords:
         kwargs["total_iters"] = max(int(total_steps), 1)
     sched = scheduler(opt, **kwargs)
+    sched.follows_budget = "total_iters" in kwargs  # see follow_budget
     return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def follow_budget(trainer) -> None:
+    """Re-aim budget-derived ``PolynomialLR`` schedules at this run's step budget.
+
+    Resuming restores the scheduler's ``total_iters`` from the checkpoint; resumed with a larger
+    budget, a finished stage then kept lr = 0 (the decay is multiplicative: 0 stays 0) and its
+    weights never changed. The lr is set in closed form for the new budget: as if the run had
+    been planned with it, from the steps already taken. Call after the checkpoint is restored
+    (``on_train_start``).
+    """
+    total = max(int(trainer.estimated_stepping_batches), 1)
+    for config in trainer.lr_scheduler_configs:
+        sched = config.scheduler
+        if not getattr(sched, "follows_budget", False) or sched.total_iters == total:
+            continue
+        sched.total_iters = total
+        lrs = sched._get_closed_form_lr()
+        for group, lr in zip(sched.optimizer.param_groups, lrs, strict=True):
+            group["lr"] = lr
+        sched._last_lr = list(lrs)

@@ -13,7 +13,13 @@ from torchmetrics.classification import MulticlassJaccardIndex
 
 from buol.classes import NUM_LOGITS
 from buol.classes import class_table as get_class_table
-from buol.lit.common import build_optimizers, log_training_loss, plain, total_loss
+from buol.lit.common import (
+    build_optimizers,
+    follow_budget,
+    log_training_loss,
+    plain,
+    total_loss,
+)
 
 STAGE_KEY = "buol_stage"
 
@@ -105,6 +111,9 @@ class Stage2D(L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[STAGE_KEY] = "2d"
+
+    def on_train_start(self) -> None:
+        follow_budget(self.trainer)
 
     def configure_optimizers(self) -> dict:
         return build_optimizers(

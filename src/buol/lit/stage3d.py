@@ -11,7 +11,13 @@ from torch import Tensor, nn
 
 from buol.classes import NUM_LOGITS
 from buol.classes import class_table as get_class_table
-from buol.lit.common import build_optimizers, log_training_loss, plain, total_loss
+from buol.lit.common import (
+    build_optimizers,
+    follow_budget,
+    log_training_loss,
+    plain,
+    total_loss,
+)
 from buol.lit.frozen2d import build_frozen, check_compatible, load_model2d
 from buol.lit.stage2d import STAGE_KEY
 from buol.lit.visual import front_view, log_category_chart, log_samples
@@ -239,6 +245,9 @@ class Stage3D(L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[STAGE_KEY] = "3d"
+
+    def on_train_start(self) -> None:
+        follow_budget(self.trainer)
 
     def configure_optimizers(self) -> dict:
         params = [p for n, p in self.named_parameters() if not n.startswith("model2d.")]
