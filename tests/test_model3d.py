@@ -376,3 +376,24 @@ def test_bad_loss_inputs_name_the_key() -> None:
         Loss3D(offset_key="offset2d")
     with pytest.raises(ValueError, match="mask_kernel"):
         Loss3D(mask_kernel=4)
+
+
+@pytest.mark.parametrize("checkpointing", ["encoder", "all"])
+def test_activation_checkpointing_gives_the_same_loss_and_gradients(checkpointing: str) -> None:
+    """Recomputation in backward replays dropout's RNG and instance norm: the step is unchanged."""
+    lifted, batch = lifted_input("hadamard", 1, 32), targets(1, 32)  # res5 2^3 for instance norm
+    results = []
+    for mode in ("none", checkpointing):
+        torch.manual_seed(0)
+        model = Model3D(fusion="hadamard", **SMALL, norm="instance", checkpointing=mode)
+        torch.manual_seed(1)  # the same dropout masks in both runs
+        loss = sum(Loss3D()(model(lifted), batch, lifted["mask"]).values())
+        loss.backward()
+        results.append((loss.detach(), {n: p.grad for n, p in model.named_parameters()}))
+    (loss, grads), (loss_ckpt, grads_ckpt) = results
+    torch.testing.assert_close(loss_ckpt, loss, rtol=0, atol=0)
+    assert grads.keys() == grads_ckpt.keys() and all(g is not None for g in grads.values())
+    for name in grads:
+        torch.testing.assert_close(grads_ckpt[name], grads[name], rtol=1e-5, atol=1e-7, msg=name)
+    with pytest.raises(ValueError, match="checkpointing must be none, encoder or all"):
+        Model3D(fusion="hadamard", **SMALL, checkpointing="decoder")

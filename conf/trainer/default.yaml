@@ -1,6 +1,7 @@
 _target_: lightning.Trainer
 accelerator: auto
 devices: 1
+num_nodes: 1  # trainer.num_nodes=2 with trainer=ddp on a cluster (README)
 precision: bf16-mixed  # AMX/AVX512-BF16 CPUs: ~35% less CPU time than 32-true (measured); use 32-true on older CPUs
 log_every_n_steps: 10
 enable_progress_bar: true

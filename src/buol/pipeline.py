@@ -15,6 +15,7 @@ from pathlib import Path
 import hydra
 import lightning as L
 import torch
+from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
@@ -197,7 +198,8 @@ def _frozen_2d(cfg: DictConfig, ckpt_2d: Path | None) -> dict:
 def train_3d(
     cfg: DictConfig, datamodule, output_dir: Path, ckpt_2d: Path | None
 ) -> dict[str, float]:
-    """Train the 3D stage on a frozen 2D model and test it; returns the test metrics."""
+    """Train the 3D stage on a frozen 2D model and test it; returns the test metrics and those
+    of the last validation."""
     module = hydra.utils.instantiate(cfg.model.stage3d, **_frozen_2d(cfg, ckpt_2d))
     loggers = _loggers(cfg, "3d")
     trainer = _trainer(cfg, "3d", output_dir, loggers, datamodule)
@@ -205,8 +207,11 @@ def train_3d(
     # What predict.py / eval.py load: weights only (the frozen 2D model included), also
     # written by a fast_dev_run, which keeps no resumable checkpoint.
     trainer.save_checkpoint(output_dir / "model3d.ckpt", weights_only=True)
+    # The last validation's metrics: val/prq is what hparams_search=optuna optimises.
+    validated = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
     trainer.test(module, datamodule=datamodule)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("test/")}
+    metrics |= validated
     _finish_loggers(loggers)
     return metrics
 
@@ -237,8 +242,15 @@ def _run(cfg: DictConfig, output_dir: Path) -> float | None:
     if cfg.stage == "2d":
         return None
     metrics = train_3d(cfg, datamodule, output_dir, ckpt_2d)
-    table = format_table(metrics, prefix="test/")
-    print(table)
-    (output_dir / "test_metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
-    (output_dir / "test_table.md").write_text(table + "\n")
-    return metrics.get(cfg.optimized_metric)
+    if rank_zero_only.rank == 0:  # DDP: every rank holds the synced metrics; one writes them
+        tested = {k: v for k, v in metrics.items() if k.startswith("test/")}
+        table = format_table(tested, prefix="test/")
+        print(table)
+        (output_dir / "test_metrics.json").write_text(json.dumps(tested, indent=2, sort_keys=True))
+        (output_dir / "test_table.md").write_text(table + "\n")
+    if cfg.optimized_metric not in metrics:
+        raise ValueError(
+            f"optimized_metric={cfg.optimized_metric} was not logged (logged: {sorted(metrics)}); "
+            "a val/ metric needs a validation pass (budget.stage3d.check_val_every_n_epoch)"
+        )
+    return metrics[cfg.optimized_metric]

@@ -7,6 +7,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import lightning as L
+from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader
 
 from buol.classes import ClassTable, class_table
@@ -131,6 +132,13 @@ class BuolDataModule(L.LightningDataModule):
             self.setup({"train": "fit", "val": "validate"}.get(split, "test"))
         self.datasets[split].volumes = self.volumes
         sampler, trainer = None, self.trainer
+        if not shuffle and trainer is not None and trainer.world_size > 1:
+            # Lightning's DistributedSampler pads every shard to the same length with repeated
+            # frames, and PRQ sums its counts over the processes: each frame must count once.
+            sampler = UnrepeatedDistributedSampler(
+                self.datasets[split], num_replicas=trainer.world_size, rank=trainer.global_rank,
+                shuffle=False,
+            )
         if shuffle and (trainer is None or trainer.world_size == 1):
             sampler, shuffle = self._train_order(len(self.datasets[split])), False
         return DataLoader(

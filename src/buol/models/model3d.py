@@ -14,6 +14,7 @@ from typing import Any, Literal
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from buol.classes import NUM_LOGITS
 from buol.models.blocks3d import BasicBlock3d, ConvNormReLU, Decoder3d, Heads3d, Norm, ResNet3d
@@ -127,6 +128,14 @@ class Model3D(nn.Module):
             lifted region (the earlier behaviour, for the A/B measurement in the README).
         channels_last: run the convolutions in NDHWC layout (a training step is ~1.2x faster
             on CPU, ``benchmarks/model3d.py``); outputs are in the default layout either way.
+        checkpointing: activation checkpointing in training (``torch.utils.checkpoint``):
+            keep only the inputs and outputs of each segment and recompute its inside during
+            backward. ``"encoder"``: the four encoder stages; ``"all"``: also the stem and each
+            decoder and head group, which hold most of the activations (paper widths, bf16,
+            64^3: 30 % less memory per sample, ``benchmarks/model3d_memory.py``). Costs about
+            one more forward. Exact with instance norm and dropout (the RNG state is
+            replayed); with ``norm="batch"`` the recomputation updates the running statistics
+            a second time.
     """
 
     def __init__(
@@ -151,6 +160,7 @@ class Model3D(nn.Module):
         semantic_prior: bool = False,
         prior_region: Literal["band", "lifted"] = "band",
         channels_last: bool = True,
+        checkpointing: Literal["none", "encoder", "all"] = "none",
     ) -> None:
         super().__init__()
         if prior_region not in ("band", "lifted"):
@@ -204,6 +214,9 @@ class Model3D(nn.Module):
         }
         self.layout = torch.channels_last_3d if channels_last else torch.contiguous_format
         self.to(memory_format=self.layout)
+        if checkpointing not in ("none", "encoder", "all"):
+            raise ValueError(f"checkpointing must be none, encoder or all, got {checkpointing!r}")
+        self.checkpointing = checkpointing
 
     def forward(self, lifted: dict[str, Tensor], *, dense: bool | None = None) -> dict[str, Tensor]:
         """Predict the 3D outputs from the lifted features.
@@ -229,10 +242,14 @@ class Model3D(nn.Module):
             key: x.contiguous(memory_format=self.layout) if x.dim() == 5 else x
             for key, x in lifted.items()
         }
-        features = self.encoder(self.stem(inputs))
+        ckpt = self.training and torch.is_grad_enabled() and self.checkpointing != "none"
+        every = ckpt and self.checkpointing == "all"
+        features = [_segment(every, self.stem, inputs)]
+        for stage in self.encoder.stages:
+            features.append(_segment(ckpt, stage, features[-1]))
         coarse = {}
         for name, decoder in self.decoders.items():
-            heads = self.heads[name](decoder(features))
+            heads = _segment(every, self.heads[name], _segment(every, decoder, features[1:]))
             # float32 (bf16 under autocast) in the default layout for the losses and grouping
             coarse |= {key: x.float().contiguous() for key, x in heads.items()}
         if self.semantic_prior and "semantic" in lifted:
@@ -291,6 +308,11 @@ class Model3D(nn.Module):
                 got = "missing" if mask is None else f"{tuple(mask.shape)} {mask.dtype}"
                 raise ValueError(f"lifted['mask'] must be bool {shape}, got {got}")
         return lifted[keys[0]].shape[2:]
+
+
+def _segment(enabled: bool, fn, *args):
+    """``fn(*args)``, under activation checkpointing when ``enabled``."""
+    return checkpoint(fn, *args, use_reentrant=False) if enabled else fn(*args)
 
 
 def _log_prior(semantic: Tensor, size: torch.Size) -> Tensor:

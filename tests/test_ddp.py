@@ -1,0 +1,96 @@
+"""DDP training on two CPU processes (``trainer=ddp_cpu``): both stages, then the test split.
+
+``python train.py`` runs in a subprocess because Lightning's ``ddp`` starts rank 1 by re-running
+the command line. A Python audit hook (``tests/io_trace``) records which process (LOCAL_RANK)
+opened or renamed which file, so the test sees the real reads and writes of each rank.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+from test_pipeline import TINY
+
+from buol.data.dataset_root import read_split
+
+ROOT = Path(__file__).resolve().parents[1]
+# 8 training frames at 2 per batch: 4 steps in one process, 2 per rank in two. 3 val / test
+# frames do not split evenly over 2 ranks (Lightning's sampler would repeat one).
+DATA = ["data.synthetic.train=8", "data.synthetic.val=3", "data.synthetic.test=3",
+        "budget.stage2d.max_epochs=1", "budget.stage3d.max_epochs=1",
+        "budget.stage2d.check_val_every_n_epoch=1",
+        "budget.stage3d.check_val_every_n_epoch=1"]  # fmt: skip
+
+
+def train(tmp: Path, name: str, *overrides: str) -> tuple[Path, dict[str, list]]:
+    """``python train.py`` into ``tmp/name``; returns the run folder and {rank: [(kind, path)]}."""
+    trace = tmp / f"trace_{name}"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT / "tests" / "io_trace"))
+    env |= {"BUOL_IO_TRACE": str(trace), "BUOL_IO_TRACE_ROOT": str(tmp)}
+    for key in ("LOCAL_RANK", "RANK", "WORLD_SIZE", "NODE_RANK"):
+        env.pop(key, None)
+    command = [sys.executable, "train.py", *TINY, *DATA, f"paths.root_dir={tmp}",
+               f"data.root={tmp}/data", f"hydra.run.dir={tmp}/{name}", *overrides]  # fmt: skip
+    done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-4000:]
+    events = defaultdict(list)
+    for file in trace.glob("*.tsv"):
+        for line in file.read_text().splitlines():
+            rank, kind, path = line.split("\t")
+            events[int(rank)].append((kind, Path(path)))
+    return tmp / name, events
+
+
+def frames_read(events: list, data: Path, split: str) -> set[str]:
+    """Names of the frames of ``split`` whose image this process read."""
+    read = {f"{p.parent.name}/{p.stem[4:]}" for kind, p in events if kind == "read"
+            and p.name.startswith("rgb_")}  # fmt: skip
+    return read & set(read_split(data, split))
+
+
+def writers(events: dict[int, list], path: Path) -> list[int]:
+    """Ranks that wrote (opened for writing or renamed onto) ``path``, once per write."""
+    return sorted(r for r, ev in events.items() for kind, p in ev if p == path and kind != "read")
+
+
+def test_ddp_trains_both_stages_on_two_processes(tmp_path):
+    run, events = train(tmp_path, "ddp", "trainer=ddp_cpu")
+    assert sorted(events) == [0, 1]  # two processes did the work
+    data = tmp_path / "data"
+
+    # Each rank trains on its own shard; the test split is scored on every frame exactly once.
+    for split in ("train", "val", "test"):
+        shards = [frames_read(events[r], data, split) for r in (0, 1)]
+        assert shards[0] and shards[1] and not shards[0] & shards[1], split
+        assert shards[0] | shards[1] == set(read_split(data, split)), split
+    last = torch.load(run / "checkpoints_3d" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert last["global_step"] == 2  # 8 frames / (2 ranks x batch 2), not 4
+
+    # The 2D cache entry and every run file are written by rank 0 only, the cache entry once.
+    cached = list((tmp_path / "cache" / "stage2d").glob("*/model2d.ckpt"))
+    assert len(cached) == 1
+    assert writers(events, cached[0]).count(0) == 1 and 1 not in writers(events, cached[0])
+    assert any(p == cached[0] for kind, p in events[1] if kind == "read")  # rank 1 loads it
+    suffixes = {".ckpt", ".csv", ".json", ".md"}
+    outputs = [p for ev in events.values() for kind, p in ev
+               if kind != "read" and p.is_relative_to(run) and p.suffix in suffixes]  # fmt: skip
+    assert {p.name for p in outputs} >= {"last.ckpt", "metrics.csv", "test_metrics.json"}
+    for path in set(outputs):
+        assert 1 not in writers(events, path), f"rank 1 wrote {path}"
+    assert [p.name for p in (run / "checkpoints_3d").iterdir()] == ["last.ckpt"]
+    assert not list(run.glob("csv_3d/version_1"))
+
+    # The PRQ of the two-process run is that of one process on the same weights.
+    ddp = json.loads((run / "test_metrics.json").read_text())
+    one, _ = train(tmp_path, "one", f"ckpt_path={run / 'checkpoints_3d' / 'last.ckpt'}")
+    single = json.loads((one / "test_metrics.json").read_text())
+    # Two training steps reconstruct nothing yet (PRQ 0), but the per-category counts say how
+    # many GT segments were scored: a frame counted twice would show in them.
+    assert sum(v for k, v in ddp.items() if k.startswith("test/fn/")) > 0
+    assert ddp == single
