@@ -12,6 +12,7 @@ defaults:
   - logger: default
   - experiment: null
   - debug: null
+  - hparams_search: null  # hparams_search=optuna (conf/hparams_search/optuna.yaml)
 
 seed: 0
 # all: 2D stage then 3D stage then test; 2d / 3d: only that stage (3d needs a 2D checkpoint).

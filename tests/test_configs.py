@@ -73,3 +73,23 @@ def test_ablation_sweep_config_covers_both_tables():
         "bu",
         "buol",
     }
+
+
+def test_paper_experiment_keeps_the_effective_batch_of_8_with_the_memory_recipe():
+    """3D: batch 4 x accumulate 2 on one GPU (8 samples of 256^3 do not fit 80 GB, README); the
+    optimizer still takes the paper's 40k steps of 8 samples, with the official 3D model."""
+    from buol.models.model3d import PAPER_SCALE, Model3D
+
+    cfg = _compose("experiment=front3d_paper", "data.root=/nonexistent", "trainer=gpu")
+    budget = OmegaConf.to_container(cfg.budget.stage3d)
+    assert budget.pop("batch_size") * budget["accumulate_grad_batches"] == 8
+    assert budget["max_steps"] == 40000 and cfg.trainer.precision == "bf16-mixed"
+    trainer = instantiate(cfg.trainer, **budget, accelerator="cpu", devices=1, logger=False,
+                          enable_checkpointing=False)  # fmt: skip
+    assert trainer.accumulate_grad_batches == 2 and trainer.max_steps == 40000
+    net = instantiate(cfg.model.stage3d.model)
+    paper = Model3D(fusion="hadamard", **PAPER_SCALE)
+    assert sum(p.numel() for p in net.parameters()) == sum(p.numel() for p in paper.parameters())
+    assert net.checkpointing == "none"
+    ddp = _compose("experiment=front3d_paper", "data.root=/x", "trainer=ddp", "trainer.num_nodes=2")
+    assert ddp.trainer.num_nodes == 2 and ddp.trainer.strategy == "ddp"

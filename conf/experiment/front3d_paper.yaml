@@ -5,6 +5,7 @@
 #   3D: Adam 5e-4 dropped x0.1 at 32k and 38k, 40k iterations, batch 8 (the official configs
 #       use 1e-4 and batch 1 per GPU; see the README's departures)
 #   python train.py data=front3d data.root=/path/to/front3d experiment=front3d_paper trainer=gpu
+# Fits one 80 GB GPU in bf16 (trainer=gpu) through the 3D batch recipe below.
 defaults:
   - override /data: front3d
 model:
@@ -40,6 +41,10 @@ model:
       decoder_kernel: 5
       norm: instance
       stem_block: residual  # the official stem: a BasicBlock per branch, 16 + 16 channels
+      head_kernel: 5  # the official heads: a 5^3 conv at the head width, then 1^3 (PAPER_SCALE)
+      # Activation checkpointing (buol.models.model3d): not needed by the recipe below;
+      # "all" takes ~25 % off the activations for ~1/3 more 3D compute (README).
+      checkpointing: none
       semantic_prior: false
     grouping_options:
       surface_threshold: 1.5
@@ -59,8 +64,12 @@ budget:
     val_check_interval: 5000
     check_val_every_n_epoch: null
   stage3d:
-    max_steps: 40000
+    max_steps: 40000  # optimizer steps, each of the paper's effective batch of 8
     max_epochs: -1
-    batch_size: 8
+    # Effective batch 8 = batch_size x GPUs x accumulate_grad_batches. A 256^3 sample takes
+    # about 12.6 GiB in bf16 (README, "Running at paper scale"), so 8 on one 80 GB GPU do not
+    # fit: 4 x 1 GPU x 2. With trainer=ddp: 4 x 2 GPUs x 1, 2 x 4 x 1, 1 x 8 x 1 (official).
+    batch_size: 4
+    accumulate_grad_batches: 2
     val_check_interval: 5000
     check_val_every_n_epoch: null
