@@ -131,8 +131,8 @@ class Model3D(nn.Module):
         checkpointing: activation checkpointing in training (``torch.utils.checkpoint``):
             keep only the inputs and outputs of each segment and recompute its inside during
             backward. ``"encoder"``: the four encoder stages; ``"all"``: also the stem and each
-            decoder and head group, which hold most of the activations (paper widths, bf16,
-            64^3: 30 % less memory per sample, ``benchmarks/model3d_memory.py``). Costs about
+            decoder and head group, which hold most of the activations (paper widths, bf16:
+            27 % less memory per sample at 96^3, ``benchmarks/model3d_memory.py``). Costs about
             one more forward. Exact with instance norm and dropout (the RNG state is
             replayed); with ``norm="batch"`` the recomputation updates the running statistics
             a second time.
