@@ -190,15 +190,18 @@ class Stage3D(L.LightningModule):
     def _eval_step(self, batch: dict, metric) -> None:
         losses, outputs = self.model_step(batch)
         frames = self.predict_panoptic(batch, outputs)
-        metric.update(
-            torch.stack([f["semantic"] for f in frames]),
-            torch.stack([f["instance"] for f in frames]),
-            batch["semantic3d"],
-            batch["instance3d"],
-            pred_distance=torch.stack([f["geometry"] for f in frames]),
-            gt_distance=batch["geometry"],
-            frustum_mask=batch["frustum_mask"],
-        )
+        # Outside autocast: under bf16-mixed the metric's float32 overlap matmul ran in
+        # bfloat16 and miscounted voxels above 256 (test PRQ 69.82 instead of 70.05, measured).
+        with torch.autocast(self.device.type, enabled=False):
+            metric.update(
+                torch.stack([f["semantic"] for f in frames]),
+                torch.stack([f["instance"] for f in frames]),
+                batch["semantic3d"],
+                batch["instance3d"],
+                pred_distance=torch.stack([f["geometry"] for f in frames]),
+                gt_distance=batch["geometry"],
+                frustum_mask=batch["frustum_mask"],
+            )
         stage = "val" if metric is self.val_prq else "test"
         self.log(f"{stage}/loss", total_loss(losses), batch_size=batch["image"].shape[0])
         self._keep_samples(batch, outputs, frames)
