@@ -3,7 +3,7 @@
     python -m buol.evaluate --data-root ROOT --split val --predictions DIR
         [--dataset front3d|matterport] [--protocol buol|dahnert] [--thickening shifted]
         [--matching greedy] [--missing error|skip|empty] [--limit N] [--workers 0]
-        [--device cpu] [--json FILE]
+        [--device cpu] [--json FILE] [--gt reference|training]
 
 Predictions: one ``DIR/<scene>/<frame>.npz`` per frame (``np.savez``, no pickle) with keys
 ``semantic`` (G, G, G) integer categories, ``instance`` (G, G, G) integer ids (0 for stuff and
@@ -17,6 +17,12 @@ segmentation (``filter_instances``: Dahnert > 200 pixels and at most 15, BUOL ev
 thing; dropped instances get id 0), BUOL's stuff segments only for stuff classes present in the
 2D segmentation (never the ceiling on 3D-Front), and the frustum mask of the dataset
 (3D-Front: ``frustum_mask.npz``, for BUOL AND the projection rule; Matterport: the frame's).
+
+``--gt training`` scores against the ground truth of the test loop of ``train.py`` instead
+(``buol.data.targets.build_sample``: the 3D stuff labels as loaded, instances filtered with the
+protocol's rule and dropped when they vanish at the lifting resolution, the frustum mask AND
+the projection rule for both datasets), so that saved predictions of a run reproduce its
+``test_metrics.json``.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from buol.data.dataset import frame_grid
 from buol.data.dataset_root import dataset_frustum_mask, read_dataset_info, read_split
 from buol.data.io import read_npz
 from buol.data.readers import RawFrame, read_frame
+from buol.data.targets import build_sample
 from buol.data.targets2d import filter_instances, renumber
 from buol.geometry import FrustumGrid
 from buol.metrics import PanopticReconstructionQuality, PRQProtocol
@@ -44,6 +51,7 @@ from buol.report import format_table
 INT_DTYPES = ("uint8", "uint16", "uint32", "int8", "int16", "int32", "int64")
 FLOAT_DTYPES = ("float32", "float64")
 MISSING = ("error", "skip", "empty")
+GT_RULES = ("reference", "training")
 LIFTING_DOWNSAMPLE = 2  # the frustum rule is evaluated at the lifting resolution (image / 2)
 
 
@@ -99,6 +107,28 @@ def ground_truth(
     }
 
 
+def training_ground_truth(
+    raw: RawFrame,
+    rules: PRQProtocol,
+    dataset: str,
+    *,
+    grid: FrustumGrid,
+    dataset_mask: np.ndarray | None,
+) -> dict[str, torch.Tensor]:
+    """The metric's GT inputs as ``Stage3D``'s test loop gets them (module docstring)."""
+    sample = build_sample(
+        raw, grid, dataset_mask=None if raw.frustum_mask is not None else dataset_mask,
+        instance_rule=rules.segments, downsample=LIFTING_DOWNSAMPLE,
+        class_table=class_table(dataset),
+    )  # fmt: skip
+    return {
+        "gt_semantic": sample["semantic3d"],
+        "gt_instance": sample["instance3d"],
+        "gt_distance": sample["geometry"],
+        "frustum_mask": sample["frustum_mask"],
+    }
+
+
 class _Frames(Dataset):
     """GT and prediction inputs of each frame of a split (None for a skipped frame)."""
 
@@ -111,9 +141,10 @@ class _Frames(Dataset):
         rules: PRQProtocol,
         dataset: str,
         missing: str,
+        gt: str = "reference",
     ) -> None:
         self.root, self.frames, self.predictions = root, frames, predictions
-        self.rules, self.dataset, self.missing = rules, dataset, missing
+        self.rules, self.dataset, self.missing, self.gt = rules, dataset, missing, gt
         info = read_dataset_info(root)
         self.voxel_size = info.voxel_size
         self.depth_range = (info.depth_min or 0.4, info.depth_max or 6.0)
@@ -131,7 +162,11 @@ class _Frames(Dataset):
         grid = self._grid(raw)
         if raw.frustum_mask is None and self._mask is None:
             self._mask = dataset_frustum_mask(self.root, grid)
-        inputs = ground_truth(raw, self.rules, self.dataset, grid=grid, dataset_mask=self._mask)
+        if self.gt == "training":
+            inputs = training_ground_truth(raw, self.rules, self.dataset, grid=grid,
+                                           dataset_mask=self._mask)  # fmt: skip
+        else:
+            inputs = ground_truth(raw, self.rules, self.dataset, grid=grid, dataset_mask=self._mask)
         shape = tuple(inputs["gt_semantic"].shape)
         if path.is_file() or self.missing == "error":
             return inputs | read_prediction(path, shape)
@@ -161,6 +196,7 @@ def evaluate(
     limit: int | None = None,
     workers: int = 0,
     device: str = "cpu",
+    gt: str = "reference",
 ) -> tuple[dict[str, float], int]:
     """PRQ of saved predictions over a split; returns (metric dict in percent, frames scored).
 
@@ -171,6 +207,8 @@ def evaluate(
     """
     if missing not in MISSING:
         raise ValueError(f"missing must be one of {MISSING}, got {missing!r}")
+    if gt not in GT_RULES:
+        raise ValueError(f"gt must be one of {GT_RULES}, got {gt!r}")
     root, predictions = Path(data_root), Path(predictions)
     if not predictions.is_dir():
         raise FileNotFoundError(f"{predictions}: predictions folder not found")
@@ -181,7 +219,7 @@ def evaluate(
         protocol, dataset, thickening=thickening, matching=matching
     ).to(device)
     source = _Frames(
-        root, frames, predictions, rules=metric.protocol, dataset=dataset, missing=missing
+        root, frames, predictions, rules=metric.protocol, dataset=dataset, missing=missing, gt=gt
     )
     loader = DataLoader(source, batch_size=None, num_workers=workers, collate_fn=_same)
     scored = 0
@@ -216,19 +254,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=0, help="frame-loading processes")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", type=Path, default=None, help="also write the metrics here")
+    parser.add_argument(
+        "--gt", default="reference", choices=GT_RULES,
+        help="reference: the evaluators' GT rules; training: the GT of train.py's test loop",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     try:
         metrics, scored = evaluate(
             args.data_root, args.split, args.predictions, dataset=args.dataset,
             protocol=args.protocol, thickening=args.thickening, matching=args.matching,
             missing=args.missing, limit=args.limit, workers=args.workers, device=args.device,
+            gt=args.gt,
         )  # fmt: skip
     except (OSError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     print(
         f"PRQ ({args.protocol} protocol, {args.dataset}, split {args.split}, {scored} frames, "
-        f"thickening {args.thickening}, matching {args.matching})\n"
+        f"thickening {args.thickening}, matching {args.matching}, GT rules {args.gt})\n"
     )
     print(format_table(metrics))
     if args.json is not None:
