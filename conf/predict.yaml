@@ -1,0 +1,35 @@
+# Entry config of `python predict.py ckpt=PATH input=IMAGE_OR_FOLDER intrinsics=...`: the same
+# groups and defaults as train.py (so a run's model=/data=/experiment= overrides apply as they
+# are), plus the prediction options. When the checkpoint lies in a train.py run folder, the
+# run's .hydra/overrides.yaml is applied first, so ckpt= alone selects the right model.
+defaults:
+  - train
+  - _self_
+
+# A 3D-stage checkpoint: a run's model3d.ckpt (weights only) or checkpoints_3d/last.ckpt.
+ckpt: null
+# An image file, a folder of images, or `data` for every frame of `split` of the data config.
+input: ???
+# Camera of the photos at their own size: fx,fy,cx,cy (pixels) | front3d | matterport | PATH.npy
+intrinsics: null
+# crop: largest centred region of the model's aspect ratio, then resize; resize: stretch.
+fit: crop
+split: test
+# With input=data: export the ground truth of each frame instead of predicting (no ckpt needed).
+export_gt: false
+# First N frames of the split (input=data); null = all.
+limit: null
+# Frames per forward; null = the 3D stage's batch size of training.
+batch_size: null
+device: cpu
+out: ${paths.output_dir}
+# Meshes: iso-surface of the unsigned distance field at this value, voxels. 0.5 puts the GT
+# meshes of the real 3D-Front sample within 1.09 voxels (median) of its depth map, 1.0 (the outer
+# face of the df < 1 shell that PRQ scores) 2.48 voxels in front of it (measured, README).
+level: 0.5
+meshes: true
+preview: true
+
+hydra:
+  run:
+    dir: ${paths.log_dir}/predict/${now:%Y-%m-%d_%H-%M-%S}

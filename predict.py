@@ -1,0 +1,32 @@
+"""Predict with a trained model: `python predict.py ckpt=PATH input=IMAGE_OR_FOLDER intrinsics=...`.
+
+Writes per input NAME.npz (volumes, the format `python -m buol.evaluate` reads),
+NAME_semantic.ply / NAME_instances.ply (meshes in camera metres), NAME.png (preview) and
+NAME.json (segments). `input=data split=test` predicts every frame of a split; add
+`export_gt=true` to export its ground truth instead. See README, "Use it on your own photo".
+"""
+
+import sys
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from buol.predict.config import with_run_overrides
+from buol.predict.run import predict, write_failures
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="predict")
+def main(cfg: DictConfig) -> None:
+    cfg = with_run_overrides(cfg, cfg.ckpt, "predict", list(HydraConfig.get().overrides.task))
+    failures = predict(cfg)
+    write_failures(cfg.out, failures)
+    if failures:
+        for name, error in failures:
+            print(f"error: {name}: {error}", file=sys.stderr)
+        sys.exit(1)
+    print(f"outputs in {cfg.out}")
+
+
+if __name__ == "__main__":
+    main()
