@@ -5,7 +5,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 ARGS ?=
 
-.PHONY: help install train test test-all lint format bench ablations clean
+.PHONY: help install train test test-all lint format bench ablations clean clean-cache
 
 help:  ## list targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed 's/:.*## /\t/'
@@ -41,3 +41,6 @@ ablations: install  ## the paper's ablation tables on the synthetic benchmark (2
 
 clean:
 	rm -rf outputs multirun .pytest_cache
+
+clean-cache: install  ## delete cached 2D models not used for DAYS days (DAYS=0: all; runs in progress keep theirs)
+	$(PY) -m buol.stage2d_cache --cache-dir $${BUOL_ROOT:-.}/cache --older-than $(or $(DAYS),0)

@@ -13,12 +13,21 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import hydra  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
+from buol.atomic import LockTimeout  # noqa: E402
+from buol.data.dataset import FrameLoadError  # noqa: E402
+from buol.data.io import DataError, original_message  # noqa: E402
+from buol.data.synthetic.root import DatasetMismatch  # noqa: E402
 from buol.pipeline import run  # noqa: E402
+
+USER_ERRORS = (DataError, DatasetMismatch, FrameLoadError, FileNotFoundError, LockTimeout)
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
 def main(cfg: DictConfig) -> float | None:
-    return run(cfg)
+    try:
+        return run(cfg)
+    except USER_ERRORS as err:  # bad data, paths or locks: the message names the file; no trace
+        raise SystemExit(f"error: {original_message(str(err))}") from None
 
 
 if __name__ == "__main__":

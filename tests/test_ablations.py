@@ -20,6 +20,7 @@ def test_miniature_sweep_end_to_end(tmp_path):
         sys.executable, "train.py", "-m", "--config-dir", "ablations/conf", "+sweep=ablation",
         "seed=0", "+row=bu,buol", f"hydra.sweep.dir={sweep}", *TINY,
         f"paths.root_dir={tmp_path}", f"data.root={tmp_path}/data", "trainer.fast_dev_run=true",
+        f"data.synthetic.default_root={tmp_path}/data",
     ]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]

@@ -138,7 +138,8 @@ def test_prepare_data_generates_the_synthetic_benchmark(tmp_path):
     plain = BuolDataModule(str(tmp_path / "plain"), **SCALE)
     plain.prepare_data()
     assert not (tmp_path / "plain").exists()
-    params = dict(train=2, val=1, test=1, image_size=(W, H), grid_size=G, voxel_size=7.68 / G)
+    params = dict(train=2, val=1, test=1, image_size=(W, H), grid_size=G, voxel_size=7.68 / G,
+                  default_root=str(tmp_path / "syn"))  # only the default root is generated
     dm = BuolDataModule(str(tmp_path / "syn"), synthetic=params, batch_size=2, **SCALE)
     dm.prepare_data()
     dm.setup("fit")

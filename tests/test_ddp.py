@@ -25,7 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = ["data.synthetic.train=8", "data.synthetic.val=3", "data.synthetic.test=3",
         "budget.stage2d.max_epochs=1", "budget.stage3d.max_epochs=1",
         "budget.stage2d.check_val_every_n_epoch=1",
-        "budget.stage3d.check_val_every_n_epoch=1"]  # fmt: skip
+        "budget.stage3d.check_val_every_n_epoch=1",
+        # The pre-training data check (rank 0) reads every frame: not what this test observes.
+        "data.check=false"]  # fmt: skip
 
 
 def train(tmp: Path, name: str, *overrides: str) -> tuple[Path, dict[str, list]]:
@@ -36,7 +38,8 @@ def train(tmp: Path, name: str, *overrides: str) -> tuple[Path, dict[str, list]]
     for key in ("LOCAL_RANK", "RANK", "WORLD_SIZE", "NODE_RANK"):
         env.pop(key, None)
     command = [sys.executable, "train.py", *TINY, *DATA, f"paths.root_dir={tmp}",
-               f"data.root={tmp}/data", f"hydra.run.dir={tmp}/{name}", *overrides]  # fmt: skip
+               f"data.root={tmp}/data", f"data.synthetic.default_root={tmp}/data",
+               f"hydra.run.dir={tmp}/{name}", *overrides]  # fmt: skip
     done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-4000:]
     events = defaultdict(list)

@@ -77,6 +77,7 @@ def test_miniature_sweep_runs_as_parallel_jobs_sharing_one_2d_stage(tmp_path):
     """
     sweep, data = tmp_path / "sweep", tmp_path / "data"
     common = [*TINY, f"paths.root_dir={tmp_path}", f"data.root={data}",
+              f"data.synthetic.default_root={data}",
               "trainer.limit_train_batches=1", "trainer.limit_val_batches=1",
               "trainer.limit_test_batches=1", "budget.stage2d.max_epochs=1",
               "budget.stage2d.check_val_every_n_epoch=1"]  # fmt: skip

@@ -42,6 +42,7 @@ def tiny_config(tmp: Path, data_root: Path, *overrides: str) -> DictConfig:
                 f"paths.root_dir={tmp}",
                 f"paths.output_dir={tmp}/run",
                 f"data.root={data_root}",
+                f"data.synthetic.default_root={data_root}",  # generated on first use
                 *overrides,
             ],
         )

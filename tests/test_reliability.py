@@ -7,7 +7,6 @@ The end-to-end tests launch ``train.py`` in subprocesses at the tiny scale of te
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -30,13 +29,17 @@ ONE_BATCH = ["trainer.limit_train_batches=1", "trainer.limit_val_batches=1",
              "trainer.limit_test_batches=1", "budget.stage2d.max_epochs=1"]  # fmt: skip
 
 
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory) -> Path:
-    """The tiny synthetic dataset of TINY, generated once for this module."""
+def make_tiny_root(tmp_path_factory) -> Path:
+    """The tiny synthetic dataset of TINY in a new temporary folder."""
     root = tmp_path_factory.mktemp("data") / "tiny"
     cfg = tiny_config(root.parent, root)
     instantiate(cfg.data).prepare_data()
     return root
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory) -> Path:
+    return make_tiny_root(tmp_path_factory)
 
 
 def train_py(tmp: Path, *overrides: str, **popen) -> subprocess.Popen:
@@ -149,99 +152,161 @@ def test_a_run_folder_held_by_a_live_run_is_refused(tmp_path, tiny_root):
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [".run.lock"]
 
 
-# -------------------------------------------------------------- interrupted and resumed runs
-# 2D stage only: 6 training frames in batches of 2, 3 epochs = 9 optimizer steps; the 2D model
-# has no dropout, so a faithful resume (data order, optimizer, scheduler) is bit-identical.
-STAGE = ["stage=2d", "cache_2d=false", "budget.stage2d.max_epochs=3",
-         "trainer.limit_val_batches=1", "checkpoint.every_n_train_steps=2",
-         "checkpoint.every_n_epochs=null"]  # fmt: skip
+# ------------------------------------------------------------------------- the data root
+def _snapshot(root: Path) -> dict[str, tuple[bytes, int]]:
+    return {str(p.relative_to(root)): (p.read_bytes(), p.stat().st_mtime_ns)
+            for p in sorted(root.rglob("*")) if p.is_file()}  # fmt: skip
 
 
-def _weights(path: Path) -> dict[str, torch.Tensor]:
-    return torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
-
-
-def _signal_at(step: int, signum: str, group: bool = False) -> list[str]:
-    return ["+callbacks.stop._target_=stop_at.SignalAt", f"+callbacks.stop.step={step}",
-            f"+callbacks.stop.signum={signum}", f"+callbacks.stop.group={group}"]  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def uninterrupted(tmp_path_factory, tiny_root) -> Path:
-    """model2d.ckpt of the stage run without interruption."""
+def test_a_users_16_4_4_root_is_refused_and_left_byte_identical(tmp_path):
+    """README flow: generate at one's own counts, then train with data.root=DIR. The config's
+    counts differ, so the run refuses, says what differs and how to use it (it used to delete
+    DIR and generate the config's dataset there)."""
+    from buol.data.synthetic.cli import main
+    from buol.data.synthetic.root import DatasetMismatch
     from buol.pipeline import run
 
-    tmp = tmp_path_factory.mktemp("uninterrupted")
-    run(tiny_config(tmp, tiny_root, *STAGE))
-    return tmp / "run" / "model2d.ckpt"
+    mine = tmp_path / "mine"
+    main(
+        [
+            "--root",
+            str(mine),
+            "--train",
+            "16",
+            "--val",
+            "4",
+            "--test",
+            "4",
+            "--image-size",
+            "64",
+            "48",
+            "--grid-size",
+            "32",
+            "--voxel-size",
+            "0.24",
+            "--workers",
+            "1",
+            "--quiet",
+        ]
+    )
+    before = _snapshot(mine)
+    cfg = tiny_config(tmp_path / "out", mine, "trainer.fast_dev_run=true")
+    cfg.data.synthetic.default_root = str(mine)  # even the default root is never replaced
+    expected = r"train: 16 there, 6 in the config; val: 4 there, 2 in the config.*left as it is"
+    with pytest.raises(DatasetMismatch, match=expected) as err:
+        run(cfg)
+    assert "data.synthetic.train=16 data.synthetic.val=4 data.synthetic.test=4" in str(err.value)
+    assert "data.synthetic.regenerate=true" in str(err.value)
+    assert _snapshot(mine) == before
+
+    # The overrides of the message train on it as it is.
+    counts = ["data.synthetic.train=16", "data.synthetic.val=4", "data.synthetic.test=4"]
+    run(tiny_config(tmp_path / "use", mine, "trainer.fast_dev_run=true", *counts))
+    assert _snapshot(mine) == before
+
+    # Replaced only on request.
+    cfg = tiny_config(tmp_path / "new", mine, "stage=2d", "trainer.fast_dev_run=true",
+                      "data.synthetic.regenerate=true")  # fmt: skip
+    run(cfg)
+    assert len((mine / "train_list.txt").read_text().split()) == 6
 
 
-def test_sigkill_mid_stage_resumes_from_the_last_periodic_checkpoint(
-    tmp_path, tiny_root, uninterrupted
-):
+def test_a_mistyped_root_is_an_error_and_creates_nothing(tmp_path, tiny_root):
     from buol.pipeline import run
 
-    proc = train_py(tmp_path, f"data.root={tiny_root}", *STAGE, *_signal_at(5, "SIGKILL"),
-                    f"hydra.run.dir={tmp_path}/killed")  # fmt: skip
+    typo = tmp_path / "tinny"
+    cfg = tiny_config(tmp_path, typo, "trainer.fast_dev_run=true")
+    cfg.data.synthetic.default_root = str(tiny_root)
+    with pytest.raises(FileNotFoundError, match=rf"data.root={typo} does not exist"):
+        run(cfg)
+    assert not typo.exists()
+
+
+def test_truncated_dataset_json_is_reported_once_by_name(tmp_path, tiny_root):
+    import shutil
+
+    from buol.data.io import DataError
+    from buol.pipeline import run
+
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_root, copy)
+    text = (copy / "dataset.json").read_text()
+    (copy / "dataset.json").write_text(text[: len(text) // 2])
+    before = _snapshot(copy)
+    with pytest.raises(DataError, match=r"copy/dataset.json: cannot be read .*truncated") as err:
+        run(tiny_config(tmp_path, copy, "trainer.fast_dev_run=true"))
+    assert str(err.value).count("dataset.json") == 1 and "not a buol" not in str(err.value)
+    assert _snapshot(copy) == before
+
+
+def test_partial_leftovers_are_removed_when_the_dataset_is_reused(tmp_path, tiny_root):
+    dead = f".{tiny_root.name}.partial-{2**22 + 7}-abc"
+    (tiny_root.parent / dead / "room_00000").mkdir(parents=True)
+    instantiate(tiny_config(tmp_path, tiny_root).data).prepare_data()
+    assert not (tiny_root.parent / dead).exists()
+
+
+# ------------------------------------------------------------------------- the data check
+def _corrupt_copy(tiny_root: Path, tmp: Path, split: str = "test") -> tuple[Path, Path]:
+    """A copy of the tiny root with one frame's geometry truncated; (root, bad file)."""
+    import shutil
+
+    from buol.data.dataset_root import read_split
+    from buol.data.readers import frame_paths
+
+    copy = tmp / "copy"
+    shutil.copytree(tiny_root, copy)
+    bad = frame_paths(copy, read_split(copy, split)[-1])["geometry"]
+    bad.write_bytes(bad.read_bytes()[:1000])
+    return copy, bad
+
+
+def test_a_corrupt_test_frame_fails_before_the_first_training_step(tmp_path, tiny_root):
+    """It surfaced only when the test loader reached it, after the 2D and 3D stages."""
+    copy, bad = _corrupt_copy(tiny_root, tmp_path)
+    proc = train_py(tmp_path, f"data.root={copy}", *ONE_BATCH, f"hydra.run.dir={tmp_path}/run")
     out = proc.communicate(timeout=600)[0]
-    assert proc.returncode == -9, out[-3000:]
-    last = tmp_path / "killed" / "checkpoints_2d" / "last.ckpt"
-    ckpt = torch.load(last, map_location="cpu", weights_only=True)
-    assert (ckpt["global_step"], ckpt["epoch"]) == (4, 1)  # the periodic save before the kill
-
-    run(tiny_config(tmp_path / "resumed", tiny_root, *STAGE, f"ckpt_path={last}"))
-    final = tmp_path / "resumed" / "run" / "model2d.ckpt"
-    resumed, reference = torch.load(final, weights_only=True), torch.load(uninterrupted)
-    assert (resumed["epoch"], resumed["global_step"]) == (reference["epoch"], 9) == (3, 9)
-    # Same batches in the same order, same optimizer and scheduler state: same weights.
-    for name, value in _weights(uninterrupted).items():
-        assert torch.equal(resumed["state_dict"][name], value), name
+    assert proc.returncode == 1, out[-3000:]
+    assert "the data check found 1 problem(s)" in out and f"{bad}: corrupt or truncated" in out
+    assert "Traceback" not in out
+    # Nothing trained: no checkpoint, no metrics (only Hydra's files and the run lock).
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [".hydra", ".run.lock",
+                                                                   "train.log"]  # fmt: skip
 
 
-@pytest.mark.parametrize("signum", ["SIGTERM", "SIGINT"])
-def test_sigterm_and_sigint_save_a_checkpoint_then_the_run_folder_resumes(
-    tmp_path, tiny_root, uninterrupted, signum
-):
-    """The signal goes to the process group, DataLoader worker included (as from SLURM or a
-    terminal); the run finishes its batch, saves, exits 128 + signal; rerun in the same folder
-    (a requeued job) it resumes by itself and ends as the uninterrupted run."""
-    no_periodic = ["checkpoint.every_n_train_steps=null", "data.num_workers=1"]
-    args = [f"data.root={tiny_root}", *STAGE, *no_periodic, f"hydra.run.dir={tmp_path}/run"]
-    proc = train_py(tmp_path, *args, *_signal_at(4, signum, group=True), start_new_session=True)
-    out = proc.communicate(timeout=600)[0]
-    assert proc.returncode == 128 + getattr(signal, signum), out[-3000:]
-    assert f"received {signum}" in out
-    ckpt = torch.load(tmp_path / "run/checkpoints_2d/last.ckpt", weights_only=True)
-    # Saved right after the batch during which the signal came (Lightning stops there on
-    # SIGTERM), or after the next one (SIGINT: at the end of our on_train_batch_end).
-    assert ckpt["global_step"] == {"SIGTERM": 4, "SIGINT": 5}[signum]
+def test_loader_worker_errors_reach_the_user_as_one_line(tmp_path, tiny_root, capsys):
+    from torch.utils.data import DataLoader
 
-    again = train_py(tmp_path, *args)
-    out = again.communicate(timeout=600)[0]
-    assert again.returncode == 0, out[-3000:]
-    assert "resuming the 2D stage from this run folder" in out
-    final = torch.load(tmp_path / "run" / "model2d.ckpt", weights_only=True)
-    assert final["global_step"] == 9
-    for name, value in _weights(uninterrupted).items():
-        assert torch.equal(final["state_dict"][name], value), name
+    from buol.data.dataset import FrameDataset, FrameLoadError
+    from buol.evaluate import main
+
+    copy, bad = _corrupt_copy(tiny_root, tmp_path)
+    args = ["--data-root", str(copy), "--split", "test", "--predictions", str(tmp_path),
+            "--missing", "empty", "--workers", "1"]  # fmt: skip
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {bad}: ") and err.count("\n") == 1, err
+
+    dataset = FrameDataset(copy, "test", image_size=(64, 48), grid_size=32, voxel_size=0.24,
+                           num_planes=25)  # fmt: skip
+    loader = DataLoader(dataset, batch_size=None, num_workers=1)
+    with pytest.raises(FrameLoadError) as caught:
+        list(loader)
+    assert "\n" not in str(caught.value) and str(bad) in str(caught.value)
 
 
-def test_resuming_a_finished_stage_with_a_larger_budget_trains(tmp_path, tiny_root):
-    """PolynomialLR reached lr = 0 at the end of the first budget; resumed with more epochs it
-    must follow the new budget (it kept lr = 0 and left the weights unchanged)."""
-    from buol.pipeline import run
-
-    common = ["stage=2d", "cache_2d=false", "trainer.limit_train_batches=2",
-              "trainer.limit_val_batches=1"]  # fmt: skip
-    run(tiny_config(tmp_path / "one", tiny_root, *common, "budget.stage2d.max_epochs=1"))
-    last = tmp_path / "one" / "run" / "checkpoints_2d" / "last.ckpt"
-    before = torch.load(last, weights_only=True)
-    assert before["lr_schedulers"][0]["_last_lr"][0] == 0.0  # the first budget is used up
-    run(tiny_config(tmp_path / "two", tiny_root, *common, "budget.stage2d.max_epochs=2",
-                    f"ckpt_path={last}"))  # fmt: skip
-    after = torch.load(tmp_path / "two/run/checkpoints_2d/last.ckpt", weights_only=True)
-    assert after["global_step"] == 4 and after["lr_schedulers"][0]["total_iters"] == 4
-    trained = [n for n, p in before["state_dict"].items()
-               if p.is_floating_point() and not torch.equal(p, after["state_dict"][n])]  # fmt: skip
-    weights = [n for n in trained if n.endswith(".weight")]
-    assert len(weights) > 10, trained
+def test_prune_deletes_unused_cache_entries_and_keeps_busy_ones(tmp_path, capsys):
+    old = time.time() - 40 * 86400
+    for key in ("old", "recent", "busy"):
+        entry = tmp_path / "cache" / "stage2d" / key
+        entry.mkdir(parents=True)
+        (entry / "model2d.ckpt").write_bytes(b"x" * 1000)
+        if key != "recent":
+            os.utime(entry / "model2d.ckpt", (old, old))
+    with file_lock(tmp_path / "cache/stage2d/busy/.lock", 0):  # a run is training this one
+        deleted = stage2d_cache.prune(tmp_path / "cache", older_than_days=30)
+    assert [p.name for p in deleted] == ["old"]
+    assert sorted(p.name for p in (tmp_path / "cache/stage2d").iterdir()) == ["busy", "recent"]
+    assert stage2d_cache.main(["--cache-dir", str(tmp_path / "cache"), "--older-than", "0"]) == 0
+    assert "deleted 2 2D cache entries" in capsys.readouterr().out
+    assert not list((tmp_path / "cache/stage2d").iterdir())

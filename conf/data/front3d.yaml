@@ -24,4 +24,5 @@ targets:
   small_instance_weight: 3.0  # SMALL_INSTANCE_WEIGHT of configs/front.yaml
 limit_frames: null
 pin_memory: true
+check: true  # check every frame the run reads before training (buol.data.quick_check)
 synthetic: null

@@ -24,4 +24,5 @@ targets:
   void_center_weight: false  # BUOL's Matterport loader skips class-0 segments
 limit_frames: null
 pin_memory: true
+check: true  # check every frame the run reads before training (buol.data.quick_check)
 synthetic: null

@@ -22,7 +22,12 @@ targets:
   instance_rule: buol  # buol: every visible thing; dahnert: > 200 px (at 320x240), at most 15
 limit_frames: null
 pin_memory: false
-synthetic:  # buol.data.synthetic.SyntheticParams; regenerated when dataset.json differs
+check: true  # check every frame the run reads before training (buol.data.quick_check)
+# The dataset at root must match this block (buol.data.synthetic.root): a differing one is
+# refused, never replaced, unless regenerate=true; only default_root is generated when absent.
+synthetic:  # buol.data.synthetic.SyntheticParams
+  regenerate: false
+  default_root: ${paths.data_dir}/synthetic
   workers: 2  # generator processes (byte-identical output for any number); 1400 frames in ~1 min
   train: 1000
   val: 200

@@ -40,7 +40,7 @@ from torch.utils.data import DataLoader, Dataset
 from buol.classes import class_table
 from buol.data.dataset import frame_grid
 from buol.data.dataset_root import dataset_frustum_mask, read_dataset_info, read_split
-from buol.data.io import read_npz
+from buol.data.io import original_message, read_npz
 from buol.data.readers import RawFrame, read_frame
 from buol.data.targets import build_sample
 from buol.data.targets2d import filter_instances, renumber
@@ -266,8 +266,8 @@ def main(argv: list[str] | None = None) -> int:
             missing=args.missing, limit=args.limit, workers=args.workers, device=args.device,
             gt=args.gt,
         )  # fmt: skip
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
+    except (OSError, ValueError) as err:  # one line naming the file, also from a worker
+        print(f"error: {original_message(str(err))}", file=sys.stderr)
         return 1
     print(
         f"PRQ ({args.protocol} protocol, {args.dataset}, split {args.split}, {scored} frames, "

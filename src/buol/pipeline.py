@@ -22,6 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 from buol import stage2d_cache
 from buol.atomic import file_lock
 from buol.checkpointing import AtomicCheckpointIO, Preempted, ResumableCheckpoint
+from buol.data.datamodule import SPLITS
 from buol.lit.frozen2d import model_spec
 from buol.lit.stage2d import STAGE_KEY
 from buol.lit.variants import check_combination
@@ -238,6 +239,9 @@ def run(cfg: DictConfig) -> float | None:
 
 def _run(cfg: DictConfig, output_dir: Path) -> float | None:
     datamodule = hydra.utils.instantiate(cfg.data)
+    datamodule.prepare_data()  # the dataset root: used as it is, generated or refused
+    if stage2d_cache.is_rank_zero():  # before any training: a bad frame fails now, named
+        datamodule.check_frames(("train", "val") if cfg.stage == "2d" else SPLITS)
     ckpt_2d = train_2d(cfg, datamodule, output_dir)
     if cfg.stage == "2d":
         return None

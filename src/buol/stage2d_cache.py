@@ -48,7 +48,7 @@ def stage2d_key(cfg: DictConfig) -> str:
     if isinstance(data.get("synthetic"), dict):  # generator processes do not change the data
         from buol.data.synthetic.generate import VERSION
 
-        ignored = {"workers", "regenerate"}
+        ignored = {"workers", "regenerate", "default_root"}
         data["synthetic"] = {k: v for k, v in data["synthetic"].items() if k not in ignored}
         data["synthetic"]["version"] = VERSION  # new generator bytes: a new 2D checkpoint
     trainer = {k: v for k, v in _container(cfg.trainer).items() if k != "enable_progress_bar"}

@@ -14,6 +14,7 @@ from buol.classes import ClassTable, class_table
 from buol.data import front3d
 from buol.data.dataset import FrameDataset
 from buol.data.dataset_root import read_dataset_info
+from buol.data.io import DataError
 from buol.data.sampler import EpochPermutation, ignore_stop_signals
 from buol.data.targets import TargetOptions
 from buol.geometry import FRONT3D_INTRINSICS, FrustumGrid
@@ -35,10 +36,13 @@ class BuolDataModule(L.LightningDataModule):
             ``FrustumGrid`` parameters (voxels, metres).
         targets: ``TargetOptions`` fields other than ``downsample`` and ``class_table``.
         synthetic: when set, ``prepare_data`` calls
-            ``buol.data.synthetic.ensure_synthetic(root, **synthetic)`` first.
+            ``buol.data.synthetic.root.prepare_root(root, **synthetic)`` first: the dataset at
+            ``root`` must match it (``regenerate`` replaces it; only ``default_root`` is
+            generated when absent).
         limit_frames: first frames per split for tiny runs: one number for every split or a
             mapping split -> number; None = all.
         pin_memory: pin batches (for GPU training).
+        check: ``check_frames`` checks the frames a run reads before it trains (False skips).
     """
 
     def __init__(
@@ -60,6 +64,7 @@ class BuolDataModule(L.LightningDataModule):
         synthetic: Mapping | None = None,
         limit_frames: int | Mapping[str, int] | None = None,
         pin_memory: bool = False,
+        check: bool = True,
     ) -> None:
         super().__init__()
         if len(image_size) != 2:
@@ -75,6 +80,7 @@ class BuolDataModule(L.LightningDataModule):
             **dict(targets or {}), downsample=downsample, class_table=class_table(dataset)
         )
         self.synthetic = None if synthetic is None else dict(synthetic)
+        self.check = check
         if limit_frames is None or isinstance(limit_frames, int):
             self.limit_frames = dict.fromkeys(SPLITS, limit_frames)
         else:
@@ -112,9 +118,31 @@ class BuolDataModule(L.LightningDataModule):
 
     def prepare_data(self) -> None:
         if self.synthetic is not None:
-            from buol.data.synthetic import ensure_synthetic
+            from buol.data.synthetic.root import prepare_root
 
-            ensure_synthetic(self.root, **self.synthetic)
+            prepare_root(self.root, **self.synthetic)
+            self.synthetic["regenerate"] = False  # once per run, not again in each trainer.fit
+
+    def check_frames(self, splits: Sequence[str]) -> None:
+        """Check every frame of ``splits`` that the loaders will read (``buol.data.quick_check``:
+        2D files in full, volume headers) before training; one ``DataError`` listing every
+        problem with its file. Nothing when ``check`` is False."""
+        if not self.check:
+            return
+        from buol.data.quick_check import quick_check, split_frames
+
+        frames, problems = split_frames(self.root, splits, self.limit_frames)
+        report = quick_check(self.root, frames, dataset=self.dataset, image_size=self.image_size,
+                             grid_size=self.grid_kwargs["grid_size"])  # fmt: skip
+        report.problems[:0] = problems
+        if not report.ok:
+            listed = "\n  ".join(report.problems[:20])
+            more = len(report.problems) - 20
+            raise DataError(self.root, (
+                f"the data check found {len(report.problems)} problem(s) in the frames this run "
+                f"reads:\n  {listed}" + (f"\n  ... and {more} more" if more > 0 else "")
+                + "\n(`python -m buol.data.check ROOT` checks in depth; data.check=false skips)"
+            ))  # fmt: skip
 
     def setup(self, stage: str | None = None) -> None:
         wanted = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",),

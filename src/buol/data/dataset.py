@@ -12,6 +12,7 @@ from torch.utils.data import Dataset
 
 from buol.classes import class_table
 from buol.data.dataset_root import dataset_frustum_mask, read_dataset_info, read_split
+from buol.data.io import original_message
 from buol.data.readers import DATASETS, read_frame
 from buol.data.targets import TargetOptions, build_sample
 from buol.geometry import FrustumGrid, Intrinsics
@@ -19,6 +20,9 @@ from buol.geometry import FrustumGrid, Intrinsics
 
 class FrameLoadError(RuntimeError):
     """A frame of a split could not be read; the message names the frame, split and cause."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(original_message(message))  # one line, also from a loader worker
 
 
 @lru_cache(maxsize=4)

@@ -25,10 +25,25 @@ from buol.geometry import Intrinsics
 Shape = Sequence[int | None]  # None matches any size along that axis
 
 
+def original_message(message: str) -> str:
+    """The message of an exception raised inside a DataLoader worker.
+
+    torch re-raises it in the main process as ``"Caught X in DataLoader worker process N.\n
+    Original Traceback (most recent call last): ...\nX: <message>"``; this returns
+    ``<message>`` (one line naming the file), and any other message unchanged.
+    """
+    if not message.startswith("Caught ") or "\nOriginal Traceback" not in message:
+        return message
+    last = message.rstrip().rsplit("\n", 1)[-1]
+    return last.split(": ", 1)[1] if ": " in last else last
+
+
 class DataError(ValueError):
     """A dataset file exists but its content is not what the format requires."""
 
-    def __init__(self, path: str | os.PathLike, problem: str) -> None:
+    def __init__(self, path: str | os.PathLike, problem: str | None = None) -> None:
+        if problem is None:  # re-raised from a DataLoader worker: one "path: problem" message
+            path, _, problem = original_message(str(path)).partition(": ")
         self.path = Path(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")

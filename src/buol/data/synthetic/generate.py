@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from buol.atomic import file_lock
 from buol.data.io import write_exr_depth, write_npz, write_rgb
 from buol.data.readers import frame_paths
 from buol.data.synthetic.frame import FrameSetup, render_frame
@@ -34,6 +35,7 @@ from buol.data.synthetic.scene import Scene, sample_scene
 # dataset.json records another version. 2: contact shadows and the 2 % largest-thing rule
 # (version-1 data generated before them kept the same parameters and was silently reused).
 VERSION = 2
+LOCK_TIMEOUT_S = 6 * 3600  # generating the default benchmark takes about a minute
 GENERATOR = "buol.synthetic"
 SPLITS = ("train", "val", "test")
 WEIGHTING_RULE = ("5 where df < 3 voxels else 1; x2 where the voxel lies behind the rendered "
@@ -236,9 +238,22 @@ def generate_synthetic(root: str | os.PathLike, *, workers: int = 1, progress: b
     """
     spec = SyntheticParams(**params)
     root = Path(root).absolute()
+    with generation_lock(root):
+        return _generate(root, spec, workers, progress)
+
+
+def generation_lock(root: Path):
+    """Exclusive lock of the dataset folder ``root`` while one process generates it (a second
+    run waits, then finds the dataset); ``.<name>_generate.lock`` in the parent folder."""
+    root.parent.mkdir(parents=True, exist_ok=True)
+    what = f"the dataset {root} (another process is generating it)"
+    return file_lock(root.parent / f".{root.name}_generate.lock", LOCK_TIMEOUT_S, what=what)
+
+
+def _generate(root: Path, spec: SyntheticParams, workers: int, progress: bool) -> Path:
+    """``generate_synthetic`` with the generation lock held."""
     if root.exists() and read_info(root) is None and (not root.is_dir() or any(root.iterdir())):
         raise FileExistsError(f"{root}: exists and is not a {GENERATOR} dataset; not replacing it")
-    root.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale(root)
     tag = f"{os.getpid()}-"
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.partial-{tag}", dir=root.parent))
@@ -266,5 +281,6 @@ def ensure_synthetic(root: str | os.PathLike, *, workers: int = 1, progress: boo
     spec = SyntheticParams(**params)
     info = read_info(Path(root))
     if info is not None and all(info.get(k) == v for k, v in spec.description().items()):
+        _remove_stale(Path(root).absolute())  # leftovers of crashed runs, also when reused
         return Path(root).absolute()
     return generate_synthetic(root, workers=workers, progress=progress, **params)
