@@ -1,8 +1,9 @@
 """Meshes of a panoptic volume: marching cubes on the distance field, vertices in camera metres.
 
 The surface is the ``level`` iso-surface of the unsigned distance field (voxels; 0.5 by
-default: the middle of the ``df < 1`` shell that PRQ scores), found by ``skimage.measure.marching_cubes`` in voxel index
-coordinates and mapped to the camera by ``FrustumGrid.voxel_to_camera``::
+default: the middle of the ``df < 1`` shell that PRQ scores), found by
+``skimage.measure.marching_cubes`` in voxel index coordinates and mapped to the camera by
+``FrustumGrid.voxel_to_camera``::
 
     X = (c_x - i) * s,   Y = (c_y - j) * s,   Z = (k - c_z) * s     (metres; x right, y down)
 

@@ -39,7 +39,7 @@ def render_points(
     colors: np.ndarray,
     normals: np.ndarray,
     *,
-    size: tuple[int, int] = (480, 360),
+    size: tuple[int, int] = (400, 300),
     spacing: float = 0.12,
     rotation: np.ndarray | None = None,
 ) -> np.ndarray:
@@ -124,12 +124,13 @@ def preview_png(
     shown = axes[0, 2].imshow(depth, cmap="viridis", interpolation="nearest")
     axes[0, 2].set_title("depth (m)", fontsize=9)
     fig.colorbar(shown, ax=axes[0, 2], fraction=0.035)
-    spacing = voxel_size * 0.8  # vertices sit about a voxel apart
+    spacing = voxel_size * 1.2  # vertices sit up to a voxel apart: no gaps between splats
     for ax, colors, name in (
         (axes[1, 0], category_colors(mesh.semantic), "3D by category"),
         (axes[1, 1], instance_colors(mesh.instance), "3D by instance (stuff grey)"),
     ):
-        ax.imshow(render_points(mesh.vertices, colors, mesh.normals, spacing=spacing))
+        ax.imshow(render_points(mesh.vertices, colors, mesh.normals, spacing=spacing),
+                  interpolation="nearest")  # fmt: skip
         ax.set_title(f"{name}, {VIEW_YAW:.0f} deg right, {VIEW_PITCH:.0f} deg above", fontsize=9)
     present = sorted(set(np.unique(mesh.semantic).tolist()) | set(np.unique(semantic2d).tolist()))
     handles = [Patch(color=PALETTE[c] / 255, label=CATEGORY_NAMES[c]) for c in present if c > 0]
@@ -138,7 +139,7 @@ def preview_png(
         ax.set_xticks([])
         ax.set_yticks([])
     axes[1, 2].set_axis_off()
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.01, right=0.97, bottom=0.01, top=0.9, wspace=0.08, hspace=0.15)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
     plt.close(fig)

@@ -145,6 +145,7 @@ def fit_to_model(
         image = np.asarray(
             Image.fromarray(np.ascontiguousarray(region)).resize(size, Image.Resampling.BILINEAR)
         )
+    image = np.array(image)  # own, writeable copy (PIL arrays are read-only)
     return ModelInput(image=image, camera=cropped.rescale(*size), crop=(left, top, cw, ch))
 
 
