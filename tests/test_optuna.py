@@ -30,7 +30,8 @@ def test_two_trials_with_fast_dev_run(tmp_path):
     sweep = tmp_path / "sweep"
     command = [sys.executable, "train.py", "hparams_search=optuna", "hydra.sweeper.n_trials=2",
                f"hydra.sweep.dir={sweep}", *TINY, f"paths.root_dir={tmp_path}",
-               f"data.root={tmp_path}/data", "trainer.fast_dev_run=true"]  # fmt: skip
+               f"data.root={tmp_path}/data", "trainer.fast_dev_run=true",
+               f"data.synthetic.default_root={tmp_path}/data"]  # fmt: skip
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     result = yaml.safe_load((sweep / "optimization_results.yaml").read_text())
