@@ -29,6 +29,8 @@ out: ${paths.output_dir}
 level: 0.5
 meshes: true
 preview: true
+# Title of the preview images (null: the input's name and the model).
+title: null
 
 hydra:
   run:

@@ -118,7 +118,7 @@ def _predict_images(cfg: DictConfig, module, files: list[Path], out: Path) -> li
             meta = {"input": str(path), "checkpoint": str(cfg.ckpt), "model": cfg.model.name,
                     "photo_camera": _camera(camera), "fit": cfg.fit,
                     "crop_left_top_width_height": list(prepared.crop),
-                    "title": f"{path.name}: {cfg.model.name} prediction"}  # fmt: skip
+                    "title": cfg.title or f"{path.name}: {cfg.model.name} prediction"}  # fmt: skip
             _export(cfg, out, path.stem, result, b, grid, prepared.image, meta, failures)
     return failures
 
@@ -153,7 +153,7 @@ def _predict_split(cfg: DictConfig, module, out: Path, metric=None, write: bool 
             kind = "ground truth" if module is None else f"{cfg.model.name} prediction"
             meta = {"input": f"{dataset.root}/{name}", "split": cfg.split, "source": kind,
                     "checkpoint": None if module is None else str(cfg.ckpt or cfg.ckpt_path),
-                    "title": f"{name} ({cfg.split} split): {kind}"}  # fmt: skip
+                    "title": cfg.title or f"{name} ({cfg.split} split): {kind}"}  # fmt: skip
             if module is None:
                 meta["labels_2d"] = "2D panoptic GT (lifting resolution)"
             _export(cfg, out, name, result, b, grid, image, meta, failures)
