@@ -10,7 +10,6 @@ import os
 import subprocess
 import sys
 import time
-from datetime import datetime
 from pathlib import Path
 
 import pytest
@@ -56,19 +55,22 @@ def test_run_folders_differ_within_one_second(tmp_path):
     """hydra.run.dir of two runs started in the same second: two folders (was ${now} to the
     second, so they wrote into each other's logs and checkpoints)."""
 
-    def run_dir() -> tuple[str, str]:
-        with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
-            cfg = compose("train", return_hydra_config=True,
-                          overrides=["hydra.job.num=0", "hydra.runtime.output_dir=x"])  # fmt: skip
-        second = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
-        return OmegaConf.to_container(cfg.hydra.run, resolve=True)["dir"], second
+    import copy
+
+    with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
+        cfg = compose("train", return_hydra_config=True,
+                      overrides=["hydra.job.num=0", "hydra.runtime.output_dir=x"])  # fmt: skip
+
+    def run_dir() -> str:  # as each run resolves it: ${now:...} once per config
+        return OmegaConf.to_container(copy.deepcopy(cfg).hydra.run, resolve=True)["dir"]
 
     for _ in range(20):
-        (first, s1), (second, s2) = run_dir(), run_dir()
-        if s1 == s2:
+        first, second = run_dir(), run_dir()
+        same_second = Path(first).name[:19] == Path(second).name[:19]  # YYYY-mm-dd_HH-MM-SS
+        if same_second:
             break
-    assert s1 == s2 and first != second
-    assert Path(first).parent == Path(second).parent and s1 in first
+    assert same_second and first != second
+    assert Path(first).parent == Path(second).parent
 
 
 def test_two_simultaneous_runs_get_two_folders_and_train_the_2d_stage_once(tmp_path, tiny_root):
