@@ -312,3 +312,16 @@ def test_prune_deletes_unused_cache_entries_and_keeps_busy_ones(tmp_path, capsys
     assert stage2d_cache.main(["--cache-dir", str(tmp_path / "cache"), "--older-than", "0"]) == 0
     assert "deleted 2 2D cache entries" in capsys.readouterr().out
     assert not list((tmp_path / "cache/stage2d").iterdir())
+
+
+@pytest.mark.parametrize("var", ["RANK", "LOCAL_RANK", "SLURM_PROCID", "JSM_NAMESPACE_RANK"])
+def test_every_launchers_rank_variable_marks_a_non_zero_rank(monkeypatch, var):
+    # SLURM tasks set only SLURM_PROCID: read as rank 0 they would all take the cache lock and
+    # deadlock against their real rank 0 (found in the issue-11 review).
+    for name in ("RANK", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID", "JSM_NAMESPACE_RANK"):
+        monkeypatch.delenv(name, raising=False)
+    assert stage2d_cache.is_rank_zero()
+    monkeypatch.setenv(var, "0")
+    assert stage2d_cache.is_rank_zero()
+    monkeypatch.setenv(var, "3")
+    assert not stage2d_cache.is_rank_zero()

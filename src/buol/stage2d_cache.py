@@ -69,8 +69,12 @@ def entry_path(cfg: DictConfig) -> Path:
 
 def is_rank_zero() -> bool:
     """Whether this process is the job's first (or only) process. Launched DDP ranks share the
-    job's cache decision and must not wait on a lock their rank 0 holds while it waits on them."""
-    return all(os.environ.get(v, "0") == "0" for v in ("RANK", "LOCAL_RANK", "NODE_RANK"))
+    job's cache decision and must not wait on a lock their rank 0 holds while it waits on them.
+    The variables are those Lightning reads for its ranks: torchrun / Lightning's launcher set
+    RANK and LOCAL_RANK, SLURM tasks (srun, submitit with tasks_per_node > 1) only SLURM_PROCID,
+    LSF's jsrun JSM_NAMESPACE_RANK."""
+    names = ("RANK", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID", "JSM_NAMESPACE_RANK")
+    return all(os.environ.get(v, "0") == "0" for v in names)
 
 
 @contextmanager
