@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 from contextlib import ExitStack
 from pathlib import Path
 
@@ -96,9 +97,13 @@ def export_frame(
         "segments": segment_table(semantic, instance, grid, things),
     }
     blobs["json"] = json.dumps(record, indent=1).encode()
+    umask = os.umask(0)
+    os.umask(umask)
     with ExitStack() as stack:  # every file renamed into place only if all were written
         for key, blob in blobs.items():
-            stack.enter_context(atomic_path(paths[key])).write_bytes(blob)
+            tmp = stack.enter_context(atomic_path(paths[key]))
+            tmp.write_bytes(blob)
+            tmp.chmod(0o666 & ~umask)  # the temporary file is private (0600); outputs are not
     return {k: paths[k] for k in blobs}
 
 
