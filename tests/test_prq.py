@@ -332,3 +332,16 @@ def test_is_in_lookup_equals_isin_including_out_of_range_ids(values):
     labels = torch.arange(-3, 20)
     expected = torch.isin(labels, torch.tensor(values, dtype=torch.long))
     assert torch.equal(is_in(labels, values), expected)
+
+
+def test_overlap_counts_stay_exact_under_bf16_autocast():
+    # Lightning's bf16-mixed wraps the eval step in autocast; a bfloat16 matmul rounds counts
+    # above 256 (1300 -> 1296), which shifted the in-training PRQ.
+    from buol.metrics.overlap import _gram
+
+    blocks = torch.zeros(1, 1, 4096, dtype=torch.int64)  # (blocks, words, voxels): 2 mask bits
+    blocks[0, 0, :1000] = 0b11
+    blocks[0, 0, 1000:1301] = 0b01
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        gram = _gram(blocks, 2, 63)
+    assert gram.tolist() == [[1301, 1000], [1000, 1000]]

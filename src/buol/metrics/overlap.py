@@ -205,4 +205,7 @@ def _gram(blocks: torch.Tensor, num_masks: int, bits_per_word: int) -> torch.Ten
     shift = (k % bits_per_word).to(values.dtype).unsqueeze(1)
     onehot = (values[k // bits_per_word] >> shift) & 1  # (K, Nc)
     onehot = onehot.to(torch.float32 if values.shape[1] < _FLOAT32_EXACT else torch.float64)
-    return (onehot @ onehot.T).round().long()
+    # Exact counts need the float32 product: an enclosing bf16 autocast would round every count
+    # above 256 (found by predict.py's round trip: PRQ 69.82 instead of 70.05).
+    with torch.autocast(onehot.device.type, enabled=False):
+        return (onehot @ onehot.T).round().long()
