@@ -21,11 +21,16 @@ install: $(VENV)/.installed  ## create/update the virtual environment
 train: install  ## BUOL end to end on the embedded synthetic benchmark (ARGS="model=bu ...")
 	$(PY) train.py $(ARGS)
 
+# Test processes (pytest-xdist): most tests run on one thread, so 2 processes use both cores of
+# the project's machines (measured: 6.0 min, against 10.3 min serially while one other job
+# shared the machine); TEST_WORKERS=0 runs serially.
+TEST_WORKERS ?= 2
+
 test: install  ## the default (fast) test suite
-	$(PY) -m pytest -q $(ARGS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) $(ARGS)
 
 test-all: install  ## every test, slow ones included
-	$(PY) -m pytest -q -m "slow or not slow" $(ARGS)
+	$(PY) -m pytest -q -n $(TEST_WORKERS) -m "slow or not slow" $(ARGS)
 
 lint: install  ## ruff
 	$(VENV)/bin/ruff check src tests benchmarks ablations train.py
