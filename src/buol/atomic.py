@@ -25,7 +25,8 @@ from pathlib import Path
 log = logging.getLogger("buol")
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this host (one owned by another user counts)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -51,7 +52,7 @@ def remove_stale_temps(folder: str | os.PathLike, name: str | None = None) -> li
     removed = []
     for path in Path(folder).glob(f".{name or '*'}.tmp-*-*"):
         pid = path.name.rsplit(".tmp-", 1)[1].partition("-")[0]
-        if pid.isdigit() and not _alive(int(pid)):
+        if pid.isdigit() and not pid_alive(int(pid)):
             path.unlink(missing_ok=True)
             removed.append(path)
     return removed

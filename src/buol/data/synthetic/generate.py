@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from buol.atomic import file_lock
+from buol.atomic import file_lock, pid_alive
 from buol.data.io import write_exr_depth, write_npz, write_rgb
 from buol.data.readers import frame_paths
 from buol.data.synthetic.frame import FrameSetup, render_frame
@@ -191,22 +191,12 @@ def _write_dataset(out: Path, params: SyntheticParams, workers: int, progress: b
     (out / "dataset.json").write_text(json.dumps(info, indent=2) + "\n")
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _remove_stale(root: Path) -> None:
     """Delete leftovers of interrupted runs (``.<name>.partial-<pid>-*`` of dead processes)."""
     for path in root.parent.glob(f".{root.name}.*-*-*"):
         kind, _, rest = path.name[len(root.name) + 2 :].partition("-")
         pid = rest.partition("-")[0]
-        if kind in {"partial", "old"} and pid.isdigit() and not _alive(int(pid)):
+        if kind in {"partial", "old"} and pid.isdigit() and not pid_alive(int(pid)):
             shutil.rmtree(path, ignore_errors=True)
 
 
