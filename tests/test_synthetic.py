@@ -148,6 +148,50 @@ def test_every_category_appears_and_instances_repeat():
     assert seen == set(range(1, 10)) and repeated >= 5
 
 
+def test_category_colours_own_a_hue_band_and_stuff_stays_unsaturated():
+    """colours=category: every thing slot but the books lies in its category's hue band (1/9 of
+    the circle), saturated; walls and floor stay below every thing's saturation."""
+    import colorsys
+
+    from buol.data.synthetic.materials import STUFF_SATURATION, instance_materials, room_materials
+
+    rng = np.random.default_rng(0)
+    for category in range(1, 10):
+        for _ in range(20):
+            for slot, (rgb, _, _) in instance_materials(rng, category, "category").items():
+                if slot == "books":
+                    continue
+                h, s, _ = colorsys.rgb_to_hsv(*rgb)
+                centre = (category - 1) / 9
+                assert min(abs(h - centre), 1 - abs(h - centre)) <= 0.03 + 1e-9, (category, slot)
+                assert s >= 0.5 - 1e-9 > STUFF_SATURATION
+    for _ in range(50):
+        room = room_materials(rng, "category")
+        assert all(colorsys.rgb_to_hsv(*room[k][0])[1] <= STUFF_SATURATION + 1e-9
+                   for k in ("wall", "floor", "baseboard"))
+
+
+@pytest.mark.parametrize("thickness", [0.02, 0.3])
+def test_walls_and_floor_are_slabs_of_wall_thickness(thickness):
+    """Every wall and floor box is wall_thickness thick and lies outside the room box, so its
+    inner face is the room bound; the default (0.02 m) keeps both faces in one voxel."""
+    from buol.classes import FLOOR, WALL
+
+    params = SyntheticParams(**{**TINY, "wall_thickness": thickness})
+    scene = gen._scene(params, 0)
+    prims = scene.primitives
+    # walls and floor span >= 2.5 m in two directions; baseboards are at most 10 cm high
+    big = np.sort(prims.half, axis=1)[:, 1] > 1.0
+    stuff = np.flatnonzero(np.isin(prims.semantic, (WALL, FLOOR)) & big)
+    assert len(stuff) == 5
+    np.testing.assert_allclose(2 * prims.half[stuff].min(1), thickness)
+    lx, _, lz = scene.size
+    for i in stuff:
+        lo, hi = prims.centre[i] - prims.half[i], prims.centre[i] + prims.half[i]
+        outside = (hi[0] <= 1e-9) | (lo[0] >= lx - 1e-9) | (hi[2] <= 1e-9) | (lo[2] >= lz - 1e-9)
+        assert outside or hi[1] <= 1e-9  # a wall outside the box, or the floor below y = 0
+
+
 def _naive_distance(prims, points):
     """Unsigned distance (metres) and nearest primitive by a loop over primitives, float64."""
     best, arg = np.full(len(points), np.inf), np.full(len(points), -1)
@@ -336,7 +380,8 @@ def test_ensure_reuses_matching_and_replaces_stale_datasets(tmp_path, monkeypatc
     [({"image_size": (63, 48)}, "image_size"), ({"train": -1}, "train=-1"),
      ({"train": 0, "val": 0, "test": 0}, "> 0 frames"),
      ({"grid_size": 32, "voxel_size": 0.1}, "does not fit"), ({"colour": 3}, "colour"),
-     ({"seed": -2}, "seed=-2"), ({"image_size": (64, 48, 3)}, "image_size")],
+     ({"seed": -2}, "seed=-2"), ({"image_size": (64, 48, 3)}, "image_size"),
+     ({"colours": "rainbow"}, "colours='rainbow'"), ({"wall_thickness": 0.0}, "wall_thickness")],
 )
 def test_bad_parameters_are_named(params, message, tmp_path):
     with pytest.raises((ValueError, TypeError), match=message):

@@ -6,6 +6,7 @@ import argparse
 import time
 
 from buol.data.synthetic.generate import SyntheticParams, ensure_synthetic, generate_synthetic
+from buol.data.synthetic.materials import COLOURS
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -25,6 +26,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel-size", type=float, default=None, help="metres (default 7.68 / G)")
     p.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene)
     p.add_argument("--no-ceiling", action="store_true", help="leave the ceiling out")
+    p.add_argument("--wall-thickness", type=float, default=d.wall_thickness, help="metres")
+    p.add_argument("--colours", choices=COLOURS, default=d.colours, help="thing colour scheme")
     p.add_argument("--force", action="store_true", help="regenerate even if the dataset matches")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -37,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         train=args.train, val=args.val, test=args.test, seed=args.seed,
         image_size=tuple(args.image_size), grid_size=args.grid_size, voxel_size=args.voxel_size,
         frames_per_scene=args.frames_per_scene, ceiling=not args.no_ceiling,
+        wall_thickness=args.wall_thickness, colours=args.colours,
     )
     build = generate_synthetic if args.force else ensure_synthetic
     start = time.perf_counter()

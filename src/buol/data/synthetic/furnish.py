@@ -46,8 +46,9 @@ def place_parts(parts: list[shapes.Part], materials: dict[str, Material], x: flo
 class Layout:
     """Furniture placement with footprint collision checks."""
 
-    def __init__(self, rng: np.random.Generator, size: tuple[float, float, float]) -> None:
-        self.rng, self.size = rng, size
+    def __init__(self, rng: np.random.Generator, size: tuple[float, float, float],
+                 colours: str = "category") -> None:
+        self.rng, self.size, self.colours = rng, size, colours
         self.ids = list(rng.permutation(THING_IDS)[:MAX_THINGS])
         self.boxes: list[tuple[float, float, float, float]] = []
         self.tops: list[float] = []
@@ -75,7 +76,7 @@ class Layout:
             if n not in ignore and new[0] < x1 + 0.05 and x0 < new[1] + 0.05 and \
                     new[2] < z1 + 0.05 and z0 < new[3] + 0.05:
                 return None
-        materials = materials or instance_materials(self.rng, category)
+        materials = materials or instance_materials(self.rng, category, self.colours)
         self.prims.append(place_parts(parts, materials, x, z, yaw, category, int(self.ids.pop()),
                                       self.rng))
         self.boxes.append(new)
@@ -135,7 +136,7 @@ def dining(layout: Layout) -> None:
         return
     hx, hz, _ = shapes.footprint(table)
     chair = shapes.chair(rng)
-    materials = instance_materials(rng, 3)
+    materials = instance_materials(rng, 3, layout.colours)
     _, cz, _ = shapes.footprint(chair)
     # (normal, half extent along it, side length, chair yaw relative to the table)
     sides = [((0, 1), hz, 2 * hx, np.pi), ((0, -1), hz, 2 * hx, 0.0),
@@ -182,7 +183,7 @@ def bedroom(layout: Layout) -> None:
         return
     hx, hz, _ = shapes.footprint(bed)
     stand = shapes.cabinet(rng, small=True)
-    materials = instance_materials(rng, 1)
+    materials = instance_materials(rng, 1, layout.colours)
     sx, sz, _ = shapes.footprint(stand)
     for side in (-1, 1):
         if rng.random() < 0.3:
@@ -226,9 +227,11 @@ def single(layout: Layout) -> None:
 GROUPS = (dining, living, bedroom, study)
 
 
-def furnish(rng: np.random.Generator, size: tuple[float, float, float]) -> Layout:
-    """Furniture for a room of ``size`` (Lx, H, Lz): one or two groups plus single pieces."""
-    layout = Layout(rng, size)
+def furnish(rng: np.random.Generator, size: tuple[float, float, float],
+            colours: str = "category") -> Layout:
+    """Furniture for a room of ``size`` (Lx, H, Lz): one or two groups plus single pieces, in
+    the colour scheme ``colours`` (``buol.data.synthetic.materials``)."""
+    layout = Layout(rng, size, colours)
     for group in rng.choice(len(GROUPS), size=int(rng.integers(1, 3)), replace=False):
         GROUPS[group](layout)
     for _ in range(int(rng.integers(2, 7))):

@@ -1,8 +1,16 @@
 """Colour families and per-category material schemes.
 
-Families overlap across categories on purpose (wood cabinets, tables, desks, dressers, shelves
-and chairs; fabric sofas, beds and chairs), so colour alone does not give the class away; each
-instance draws its own colours, so two chairs in one room differ slightly.
+Two colour schemes (``SyntheticParams.colours``):
+
+- ``category`` (default since version 3): every thing category owns a band of hues (1/9 of the
+  hue circle, saturated) and stuff stays unsaturated, so the category is learnable from a few
+  epochs of a from-scratch 2D network on 2 CPU cores (issue 9: with ``mixed`` colours the val
+  thing mIoU was 22.5 % after 8 epochs). Textures and shapes stay as they are.
+- ``mixed``: families overlap across categories on purpose (wood cabinets, tables, desks,
+  dressers, shelves and chairs; fabric sofas, beds and chairs), so colour alone does not give
+  the class away.
+
+Each instance draws its own colours, so two chairs in one room differ slightly.
 """
 
 from __future__ import annotations
@@ -66,8 +74,24 @@ SCHEMES: dict[int, tuple[list[str], list[float], float, list[str]]] = {
 }
 
 
-def instance_materials(rng: np.random.Generator, category: int) -> dict[str, Material]:
-    """One material per role slot for a new instance of ``category``."""
+COLOURS = ("category", "mixed")
+STUFF_SATURATION = 0.25  # the most saturated wall or floor colour under ``category``
+
+
+def category_colour(rng: np.random.Generator, category: int) -> tuple[float, float, float]:
+    """A saturated colour of the hue band (1/9 of the circle) owned by thing ``category``."""
+    hue = (category - 1) / 9 + rng.uniform(-0.03, 0.03)
+    return _hsv(hue, rng.uniform(0.5, 0.85), rng.uniform(0.4, 0.85))
+
+
+def instance_materials(rng: np.random.Generator, category: int, colours: str = "category"
+                       ) -> dict[str, Material]:
+    """One material per role slot for a new instance of ``category`` (scheme ``colours``)."""
+    if colours == "category":
+        mixed = instance_materials(rng, category, "mixed")
+        slots = {slot: (category_colour(rng, category), texture, scale)
+                 for slot, (_, texture, scale) in mixed.items() if slot != "books"}
+        return {**slots, "books": family(rng, "books")}
     primary_families, probs, same, secondary_families = SCHEMES[category]
     primary = family(rng, str(rng.choice(primary_families, p=probs)))
     if rng.random() < same:
@@ -84,8 +108,22 @@ def instance_materials(rng: np.random.Generator, category: int) -> dict[str, Mat
     }
 
 
-def room_materials(rng: np.random.Generator) -> dict[str, Material]:
-    """Wall (plain or striped wallpaper), floor (planks, tiles or carpet), ceiling, baseboard."""
+def room_materials(rng: np.random.Generator, colours: str = "category") -> dict[str, Material]:
+    """Wall (plain or striped wallpaper), floor (planks, tiles or carpet), ceiling, baseboard.
+
+    Under ``category`` colours the wall, floor and baseboard saturation is capped at
+    ``STUFF_SATURATION``, below every thing colour.
+    """
+    out = _room_materials(rng)
+    if colours == "category":
+        for slot in ("wall", "floor", "baseboard"):
+            (r, g, b), texture, scale = out[slot]
+            h, s, v = colorsys.rgb_to_hsv(r, g, b)
+            out[slot] = _hsv(h, min(s, STUFF_SATURATION), v), texture, scale
+    return out
+
+
+def _room_materials(rng: np.random.Generator) -> dict[str, Material]:
     u = rng.uniform
     wall = _hsv(u(0, 1), u(0, 0.25), u(0.6, 0.95))
     wall_texture = STRIPES if rng.random() < 0.3 else PLAIN

@@ -34,6 +34,7 @@ _OVERRIDES = {
     "depth_max": "data.depth_max", "seed": "data.synthetic.seed",
     "frames_per_scene": "+data.synthetic.frames_per_scene",
     "truncation": "+data.synthetic.truncation", "ceiling": "+data.synthetic.ceiling",
+    "wall_thickness": "+data.synthetic.wall_thickness", "colours": "+data.synthetic.colours",
 }  # fmt: skip
 
 

@@ -21,7 +21,10 @@ from buol.data.synthetic.primitives import Primitives
 
 WALL_ID, FLOOR_ID = 25, 29
 CANDIDATES = 4
-WALL_THICKNESS = 0.3  # thicker than a voxel, so the outer faces stay off the inner surface band
+# Walls and floor are thin slabs (version 3; 0.3 m before): 3D-Front's room surfaces are
+# single faces, and the outer faces of thick slabs were labelled GT surface up to 0.6 m behind
+# the room bound, beyond every lifting's reach (docs/scale.md).
+WALL_THICKNESS = 0.02
 
 
 @dataclass(frozen=True)
@@ -67,11 +70,13 @@ class Camera:
         return Camera(np.asarray(position, dtype=np.float64), np.stack((right, down, forward), 1))
 
 
-def _shell(rng: np.random.Generator, size: tuple[float, float, float], ceiling: bool) -> Primitives:
-    """Four walls (each its own 2D instance, with a baseboard), the floor and the ceiling."""
+def _shell(rng: np.random.Generator, size: tuple[float, float, float], ceiling: bool,
+           thickness: float, colours: str) -> Primitives:
+    """Four walls (each its own 2D instance, with a baseboard), the floor and the ceiling, as
+    slabs ``thickness`` metres thick outside the room box."""
     lx, h, lz = size
-    t = WALL_THICKNESS
-    materials = room_materials(rng)
+    t = thickness
+    materials = room_materials(rng, colours)
     b, bh = 0.015, rng.uniform(0.06, 0.1)
     # (x0, x1, z0, z1) of the walls at z = 0, x = Lx, z = Lz, x = 0 and of their baseboards
     walls = [(-t, lx + t, -t, 0.0), (lx, lx + t, 0.0, lz), (-t, lx + t, lz, lz + t),
@@ -91,15 +96,18 @@ def _shell(rng: np.random.Generator, size: tuple[float, float, float], ceiling: 
     return Primitives.concat(prims)
 
 
-def sample_scene(rng: np.random.Generator, ceiling: bool = True) -> Scene:
-    """A random furnished room (3.2-6 m square-ish, 2.5-3 m high) with random lighting."""
+def sample_scene(rng: np.random.Generator, ceiling: bool = True,
+                 wall_thickness: float = WALL_THICKNESS, colours: str = "category") -> Scene:
+    """A random furnished room (3.2-6 m square-ish, 2.5-3 m high) with random lighting, walls
+    and floor ``wall_thickness`` metres thick, things in the colour scheme ``colours``."""
     size = (rng.uniform(3.2, 6.0), rng.uniform(2.5, 3.0), rng.uniform(3.2, 6.0))
-    layout = furnish.furnish(rng, size)
+    layout = furnish.furnish(rng, size, colours)
     elevation, azimuth = rng.uniform(0.5, 1.2), rng.uniform(-np.pi, np.pi)
     light = np.array([np.cos(elevation) * np.sin(azimuth), np.sin(elevation),
                       np.cos(elevation) * np.cos(azimuth)])
     return Scene(
-        primitives=Primitives.concat([_shell(rng, size, ceiling)] + layout.prims),
+        primitives=Primitives.concat([_shell(rng, size, ceiling, wall_thickness, colours)]
+                                      + layout.prims),
         size=size,
         footprints=np.array(layout.boxes, dtype=np.float64).reshape(-1, 4),
         targets=np.array(layout.centres, dtype=np.float64).reshape(-1, 3),
