@@ -9,7 +9,15 @@ ROWS = {
     "bu_3d": {"label": "BU-3D", "lifted": "Semantics", "assignment": "category"},
     "bu": {"label": "BU", "lifted": "Semantics", "assignment": "category"},
     "buol": {"label": "BUOL", "lifted": "Semantics", "assignment": "category"},
+    # The semantic prior's A/B on ground-truth 2D (ablations/conf/sweep/prior.yaml; not in paper)
+    "bu_gt2d": {"label": "BU, GT 2D, prior", "lifted": "Semantics", "assignment": "category"},
+    "bu_gt2d_noprior": {"label": "BU, GT 2D, no prior", "lifted": "Semantics",
+                        "assignment": "category"},
+    "buol_gt2d": {"label": "BUOL, GT 2D, prior", "lifted": "Semantics", "assignment": "category"},
+    "buol_gt2d_noprior": {"label": "BUOL, GT 2D, no prior", "lifted": "Semantics",
+                          "assignment": "category"},
 }
+PRIOR_ROWS = ("bu_gt2d", "bu_gt2d_noprior", "buol_gt2d", "buol_gt2d_noprior")
 VARIANT_ROWS = ("td_pd_random", "bu_3d", "bu", "buol")  # Table 4
 ASSIGNMENT_ROWS = ("td_pd_random", "td_pd_category", "bu")  # Table 5
 
@@ -64,4 +72,11 @@ ORDERINGS = (
     ("bu", "bu_3d", "2D centers group better than 3D centers (BU > BU-3D)"),
     ("bu", "td_pd_category", "semantic lifting beats category-sorted instance channels"),
     ("td_pd_category", "td_pd_random", "category-sorted beats random instance channels"),
+)
+# Paired comparisons of the prior A/B (ground-truth 2D).
+PRIOR_ORDERINGS = (
+    ("buol_gt2d", "bu_gt2d", "BUOL > BU on GT 2D, with the prior"),
+    ("buol_gt2d_noprior", "bu_gt2d_noprior", "BUOL > BU on GT 2D, without the prior"),
+    ("bu_gt2d", "bu_gt2d_noprior", "the prior helps BU (GT 2D)"),
+    ("buol_gt2d", "buol_gt2d_noprior", "the prior helps BUOL (GT 2D)"),
 )

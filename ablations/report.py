@@ -71,7 +71,7 @@ def summary_table(
             else (f"{paper.ROWS[row]['lifted']} | {paper.ROWS[row]['assignment']}")
         )
         cells = [
-            f"{_cell(stats(runs.get(row, {}), m))} | {_paper(paper.SUMMARY[row].get(m))}"
+            f"{_cell(stats(runs.get(row, {}), m))} | {_paper(paper.SUMMARY.get(row, {}).get(m))}"
             for m in metrics
         ]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
@@ -101,10 +101,11 @@ def paired_gaps(better: dict, worse: dict, key: str = "prq") -> dict[int, float]
     return {s: better[s][key] - worse[s][key] for s in seeds}
 
 
-def orderings(runs: dict) -> list[str]:
-    """Each ordering the paper claims: our means, the paired per-seed gaps, a plain verdict."""
+def orderings(runs: dict, claims: tuple = paper.ORDERINGS) -> list[str]:
+    """Each ordering of ``claims`` (better row, worse row, what): our means, the paired
+    per-seed gaps, a plain verdict."""
     lines = []
-    for better, worse, what in paper.ORDERINGS:
+    for better, worse, what in claims:
         a, b = stats(runs.get(better, {}), "prq"), stats(runs.get(worse, {}), "prq")
         gaps = paired_gaps(runs.get(better, {}), runs.get(worse, {}))
         if a is None or b is None or not gaps:
@@ -144,7 +145,8 @@ def write_csvs(runs: dict, out: Path) -> None:
                 s = stats(runs.get(row, {}), m)
                 if s is not None:
                     w.writerow(
-                        [row, m, f"{s[0]:.4f}", f"{s[1]:.4f}", s[2], paper.SUMMARY[row].get(m, "")]
+                        [row, m, f"{s[0]:.4f}", f"{s[1]:.4f}", s[2],
+                         paper.SUMMARY.get(row, {}).get(m, "")]
                     )
     with open(out / "per_category.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -210,15 +212,41 @@ def plot(runs: dict, out: Path) -> list[Path]:
     return paths + [out / "prq_by_category.png"]
 
 
+def prior_section(runs: dict) -> list[str]:
+    """The semantic prior's A/B on ground-truth 2D: table and paired comparisons."""
+    return [
+        "## The semantic prior on ground-truth 2D (not in the paper)",
+        "",
+        *summary_table(runs, paper.PRIOR_ROWS, METRICS, "Method"),
+        "",
+        *orderings(runs, paper.PRIOR_ORDERINGS),
+        "",
+    ]
+
+
 def render(sweep: Path, out: Path) -> str:
     runs = collect(sweep)
     out.mkdir(parents=True, exist_ok=True)
     seeds = sorted({s for r in runs.values() for s in r})
-    text = [
+    head = [
         f"# Ablations on the synthetic benchmark (sweep `{sweep}`)",
         "",
         f"Seeds: {seeds}. Values: mean ± std over seeds, in %; paper values are 3D-Front.",
         "",
+    ]
+    text = head + (prior_section(runs) if any(r in runs for r in paper.PRIOR_ROWS) else [])
+    if any(r in runs for r in paper.VARIANT_ROWS + paper.ASSIGNMENT_ROWS):
+        text += paper_sections(runs)
+    markdown = "\n".join(text)
+    (out / "tables.md").write_text(markdown)
+    write_csvs(runs, out)
+    plot(runs, out)
+    return markdown
+
+
+def paper_sections(runs: dict) -> list[str]:
+    """Tables 4 and 5 of the paper, PRQ per category and the paper's orderings."""
+    return [
         "## Variants (paper Table 4)",
         "",
         *summary_table(runs, paper.VARIANT_ROWS, METRICS, "Method"),
@@ -239,11 +267,6 @@ def render(sweep: Path, out: Path) -> str:
         *orderings(runs),
         "",
     ]
-    markdown = "\n".join(text)
-    (out / "tables.md").write_text(markdown)
-    write_csvs(runs, out)
-    plot(runs, out)
-    return markdown
 
 
 def _shown(path: Path) -> str:

@@ -1,10 +1,11 @@
-"""`make ablations`: run the ablation sweep (both paper tables, 2 seeds) and render the report.
+"""`make ablations`: run the ablation sweep (both paper tables, 3 seeds) and render the report.
 
-    python -m ablations.run [hydra overrides ...]
+    python -m ablations.run [+sweep=prior] [hydra overrides ...]
 
-Runs ``train.py -m --config-dir ablations/conf +sweep=ablation`` into
-``outputs/ablation/<time>``, then ``ablations.report`` into ``ablations/results`` and writes
-``RUN.md`` there with the command, the commit it ran at and the wall time.
+Runs ``train.py -m --config-dir ablations/conf +sweep=<name>`` (default ``ablation``) into
+``outputs/<name>/<time>``, then ``ablations.report`` into ``ablations/results`` (another sweep:
+``ablations/results/<name>``) and writes ``RUN.md`` there with the command, the commit it ran
+at and the wall time.
 """
 
 from __future__ import annotations
@@ -38,21 +39,25 @@ def _commit() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     overrides = list(sys.argv[1:] if argv is None else argv)
-    sweep = ROOT / "outputs" / "ablation" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    # +sweep=prior picks another sweep of ablations/conf/sweep; its report goes to a subfolder
+    chosen = [o.split("=", 1)[1] for o in overrides if o.startswith("+sweep=")]
+    name = chosen[-1] if chosen else "ablation"
+    stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    sweep = ROOT / "outputs" / name / stamp
     command = [
         sys.executable,
         "train.py",
         "-m",
         "--config-dir",
         "ablations/conf",
-        "+sweep=ablation",
+        *([] if chosen else ["+sweep=ablation"]),
         f"hydra.sweep.dir={sweep}",
         *overrides,
     ]
     commit, start = _commit(), time.time()
     subprocess.run(command, cwd=ROOT, check=True)
     wall = time.time() - start
-    out = ROOT / "ablations" / "results"
+    out = ROOT / "ablations" / "results" / ("" if name == "ablation" else name)
     render(sweep, out)
     shown = " ".join(["python", *command[1:]]).replace(str(ROOT) + "/", "")
     (out / "RUN.md").write_text(

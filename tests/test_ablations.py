@@ -59,3 +59,30 @@ def test_orderings_compare_rows_seed_by_seed():
     assert "**mixed" in lines["bottom-up beats top-down (BU > TD-PD)"]
     assert "**holds**" in lines["2D centers group better than 3D centers (BU > BU-3D)"]
     assert "not measured (missing runs)" in lines["category-sorted beats random instance channels"]
+
+
+def test_prior_sweep_report_has_only_the_prior_section(tmp_path):
+    """A sweep of the prior A/B rows renders its own table and paired comparisons."""
+    import json
+
+    from ablations.report import render
+
+    values = {"bu_gt2d": (60.0, 58.0), "bu_gt2d_noprior": (55.0, 57.0),
+              "buol_gt2d": (66.0, 62.0), "buol_gt2d_noprior": (61.0, 63.0)}
+    for n, (row, prqs) in enumerate(values.items()):
+        for seed, prq in enumerate(prqs):
+            job = tmp_path / "sweep" / f"{n}_{seed}"
+            (job / ".hydra").mkdir(parents=True)
+            (job / ".hydra" / "config.yaml").write_text(
+                f"row_name: {row}\nseed: {seed}\nmodel: {{name: x}}\n")
+            metrics = {f"test/{k}": prq for k in ("prq", "rsq", "rrq", "prq_th", "prq_st")}
+            (job / "test_metrics.json").write_text(json.dumps(metrics))
+    tables = render(tmp_path / "sweep", tmp_path / "out")
+    assert "## The semantic prior on ground-truth 2D" in tables
+    assert "Table 4" not in tables
+    lines = tables.splitlines()
+    bu = next(x for x in lines if "the prior helps BU (GT 2D)" in x)
+    assert "**holds in both seeds**" in bu and "seed 0: +5.00, seed 1: +1.00" in bu
+    buol = next(x for x in lines if "the prior helps BUOL (GT 2D)" in x)
+    assert "**mixed" in buol and "seed 0: +5.00, seed 1: -1.00" in buol
+    assert "| BUOL, GT 2D, prior | 64.00 ± 2.83" in tables

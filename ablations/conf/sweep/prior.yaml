@@ -1,0 +1,21 @@
+# @package _global_
+# The semantic prior's A/B (issue 9): BU and BUOL on ground-truth 2D (model.stage3d.oracle2d:
+# the lifting reads the GT depth, semantics, instances and multi-plane occupancy), with and
+# without the prior, at the ablation sweep's 3D budget. The 2D model is only built, not used;
+# it comes from the same per-seed cache as the ablation.
+#   python -m ablations.run +sweep=prior      (report in ablations/results/prior)
+defaults:
+  - override /logger: default
+sweep_name: prior
+budget:
+  stage3d:
+    max_epochs: 1
+    limit_train_batches: 75
+    limit_test_batches: 13
+    check_val_every_n_epoch: 1000
+hydra:
+  mode: MULTIRUN
+  sweeper:
+    params:
+      seed: 0,1
+      +row: bu_gt2d,bu_gt2d_noprior,buol_gt2d,buol_gt2d_noprior
