@@ -397,3 +397,28 @@ def test_activation_checkpointing_gives_the_same_loss_and_gradients(checkpointin
         torch.testing.assert_close(grads_ckpt[name], grads[name], rtol=1e-5, atol=1e-7, msg=name)
     with pytest.raises(ValueError, match="checkpointing must be none, encoder or all"):
         Model3D(fusion="hadamard", **SMALL, checkpointing="decoder")
+
+
+@pytest.mark.parametrize(("depth", "kernel"), [(2, 3), (3, 5), (8, 3)])
+def test_bf16_conv_weight_gradient_is_right_on_a_short_depth(depth, kernel):
+    """torch 2.14.1's CPU bfloat16 conv3d weight gradient reads uninitialised memory when the
+    input depth is below the kernel's (res5 at 32^3, the oracle test's NaN after one step);
+    ``Conv3d`` must give the float64 gradient there under bf16 autocast, every time."""
+    from buol.models.blocks3d import Conv3d
+
+    torch.manual_seed(0)
+    conv = Conv3d(16, 8, kernel, padding=kernel // 2, bias=False)
+    x = torch.randn(2, 16, depth, 4, 4)
+    g = torch.randn(2, 8, depth, 4, 4)
+    reference = torch.nn.grad.conv3d_weight(
+        x.bfloat16().double(), conv.weight.shape, g.bfloat16().double(), padding=kernel // 2
+    )
+    for _ in range(10):
+        torch.full((1 << 20,), float("nan")).sum()  # NaN left in freed memory
+        conv.weight.grad = None
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = conv(x)
+        y.backward(g.to(y.dtype))
+        assert torch.isfinite(conv.weight.grad).all()
+        error = (conv.weight.grad.double() - reference).abs().max()
+        assert error <= 0.02 * reference.abs().max()

@@ -164,11 +164,6 @@ def test_ckpt_path_resumes_the_2d_stage(tmp_path, data_root):
     assert [p.name for p in (tmp_path / "two/run/checkpoints_2d").iterdir()] == ["last.ckpt"]
 
 
-# Known defect, not hidden: in 3 of 10 repeated runs of this test at this commit (same data, same
-# seed, same basetemp) the validation step after the one training step raised the NaN guard on
-# loss_semantic3d; the cause (some unseeded or uninitialised state in the oracle-2D 3D path) is
-# not found yet. The test still runs and reports XPASS / XFAIL; see the closing note of issue 9.
-@pytest.mark.xfail(strict=False, raises=FloatingPointError, reason="intermittent NaN, issue 9")
 def test_oracle_2d_runs_the_3d_stage_on_ground_truth_2d(tmp_path, data_root):
     cfg = tiny_config(
         tmp_path, data_root, "model.stage3d.oracle2d=true", "trainer.fast_dev_run=true"

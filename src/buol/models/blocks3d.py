@@ -33,6 +33,42 @@ def norm3d(kind: Norm, channels: int) -> nn.Module:
     raise ValueError(f"unknown norm {kind!r}; expected 'batch' or 'instance'")
 
 
+class Conv3d(nn.Conv3d):
+    """``nn.Conv3d`` that computes in float32 where torch's CPU bfloat16 kernel is wrong.
+
+    With torch 2.14.1 (oneDNN 3.12) the CPU bfloat16 weight gradient of a 3D convolution whose
+    input depth is shorter than the kernel's depth extent (3^3 on depth 2, 5^3 on depths 2..4:
+    res5 and its ASPP at 32^3 and 64^3) reads uninitialised memory: garbage in whole input-channel
+    blocks, sometimes NaN, changing from run to run (measured against a float64 reference; the
+    forward and the input gradient are right). Under ``bf16-mixed`` that garbage reached Adam and
+    turned weights into NaN after one step (issue 9, the intermittent NaN of the oracle-2D test).
+    Such volumes are tiny, so float32 there costs nothing; other inputs keep the bfloat16 path.
+    """
+
+    def _conv_forward(self, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        if not _bf16_short_depth(self, input, weight):
+            return super()._conv_forward(input, weight, bias)
+        with torch.autocast("cpu", enabled=False):
+            out = super()._conv_forward(
+                input.float(), weight.float(), None if bias is None else bias.float()
+            )
+        # bf16-true (a bfloat16 module, no autocast): hand back the dtype the layer had.
+        return out if weight.dtype == torch.float32 else out.to(weight.dtype)
+
+
+def _bf16_short_depth(conv: nn.Conv3d, input: Tensor, weight: Tensor) -> bool:
+    """Whether ``Conv3d`` must avoid the CPU bfloat16 weight-gradient kernel for this input."""
+    if input.device.type != "cpu" or not (torch.is_grad_enabled() and weight.requires_grad):
+        return False
+    bf16 = (
+        weight.dtype == torch.bfloat16
+        or input.dtype == torch.bfloat16
+        or (torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16)
+    )
+    extent = conv.dilation[0] * (conv.kernel_size[0] - 1) + 1
+    return bf16 and input.dim() == 5 and input.shape[2] < extent
+
+
 class ConvNormReLU(nn.Sequential):
     """Conv3d (no bias) -> norm -> ReLU with 'same' padding for odd kernels."""
 
@@ -50,9 +86,7 @@ class ConvNormReLU(nn.Sequential):
             raise ValueError(f"kernel_size must be odd, got {kernel_size}")
         padding = dilation * (kernel_size // 2)
         super().__init__(
-            nn.Conv3d(
-                in_channels, out_channels, kernel_size, stride, padding, dilation, bias=False
-            ),
+            Conv3d(in_channels, out_channels, kernel_size, stride, padding, dilation, bias=False),
             norm3d(norm, out_channels),
             nn.ReLU(inplace=True),
         )
@@ -64,7 +98,7 @@ class BasicBlock3d(nn.Module):
     def __init__(self, in_channels: int, out_channels: int, *, stride: int, norm: Norm) -> None:
         super().__init__()
         self.conv1 = ConvNormReLU(in_channels, out_channels, stride=stride, norm=norm)
-        self.conv2 = nn.Conv3d(out_channels, out_channels, 3, padding=1, bias=False)
+        self.conv2 = Conv3d(out_channels, out_channels, 3, padding=1, bias=False)
         self.norm2 = norm3d(norm, out_channels)
         self.shortcut: nn.Module = nn.Identity()
         if stride != 1 or in_channels != out_channels:
