@@ -2,7 +2,9 @@ _target_: lightning.Trainer
 accelerator: auto
 devices: 1
 num_nodes: 1  # trainer.num_nodes=2 with trainer=ddp on a cluster (README)
-precision: bf16-mixed  # AMX/AVX512-BF16 CPUs: ~35% less CPU time than 32-true (measured); use 32-true on older CPUs
+# bf16-mixed where the CPU (AVX512-BF16, AMX) or GPU computes bfloat16 natively, else
+# 32-true: emulated bfloat16 took 2.46x the time of 32-true on an AVX-512 Xeon (buol.precision).
+precision: ${buol.precision:}
 log_every_n_steps: 10
 enable_progress_bar: true
 fast_dev_run: false
