@@ -40,6 +40,32 @@ def collect(sweep: Path) -> dict[str, dict[int, dict[str, float]]]:
     return runs
 
 
+def collect_2d(sweep: Path) -> dict[int, dict[str, float]]:
+    """seed -> the last validation scores of that seed's 2D model (``val_metrics_2d.json``,
+    linked into every job folder from the 2D cache; the first job found per seed)."""
+    out: dict[int, dict[str, float]] = {}
+    for scores in sorted(sweep.glob("*/val_metrics_2d.json")):
+        seed = int(OmegaConf.load(scores.parent / ".hydra" / "config.yaml").seed)
+        values = json.loads(scores.read_text())
+        if values and seed not in out:
+            out[seed] = {k.removeprefix("val/"): float(v) for k, v in values.items()}
+    return out
+
+
+def stage2d_table(scores: dict[int, dict[str, float]]) -> list[str]:
+    """Val IoU of the 2D semantics per category and seed, thing and overall mIoU first."""
+    if not scores:
+        return ["No 2D validation scores found (2D models trained before they were saved)."]
+    seeds = sorted(scores)
+    keys = ["miou_th", "miou", *(f"iou/{c}" for c in paper.CATEGORIES)]
+    lines = ["| 2D val | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+             "|---|" + "---|" * len(seeds)]
+    for key in keys:
+        cells = [f"{scores[s][key]:.1f}" if key in scores[s] else "–" for s in seeds]
+        lines.append(f"| {key.removeprefix('iou/')} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def stats(runs: dict[int, dict[str, float]], key: str) -> tuple[float, float, int] | None:
     values = [m[key] for m in runs.values() if key in m]
     if not values:
@@ -236,6 +262,8 @@ def render(sweep: Path, out: Path) -> str:
     ]
     text = head + (prior_section(runs) if any(r in runs for r in paper.PRIOR_ROWS) else [])
     if any(r in runs for r in paper.VARIANT_ROWS + paper.ASSIGNMENT_ROWS):
+        text += ["## The 2D stage (IoU in % on the val split, last validation)", "",
+                 *stage2d_table(collect_2d(sweep)), ""]
         text += paper_sections(runs)
     markdown = "\n".join(text)
     (out / "tables.md").write_text(markdown)

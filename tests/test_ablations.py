@@ -86,3 +86,23 @@ def test_prior_sweep_report_has_only_the_prior_section(tmp_path):
     buol = next(x for x in lines if "the prior helps BUOL (GT 2D)" in x)
     assert "**mixed" in buol and "seed 0: +5.00, seed 1: -1.00" in buol
     assert "| BUOL, GT 2D, prior | 64.00 ± 2.83" in tables
+
+
+def test_2d_scores_are_reported_per_seed(tmp_path):
+    import json
+
+    from ablations.report import collect_2d, stage2d_table
+
+    for seed, chair in ((0, 61.25), (1, 48.0)):
+        for job in (f"a{seed}", f"b{seed}"):
+            folder = tmp_path / job
+            (folder / ".hydra").mkdir(parents=True)
+            (folder / ".hydra" / "config.yaml").write_text(f"seed: {seed}\n")
+            scores = {"val/miou_th": chair / 2, "val/iou/chair": chair}
+            (folder / "val_metrics_2d.json").write_text(json.dumps(scores))
+    scores = collect_2d(tmp_path)
+    assert scores == {0: {"miou_th": 30.625, "iou/chair": 61.25},
+                      1: {"miou_th": 24.0, "iou/chair": 48.0}}
+    lines = stage2d_table(scores)
+    assert lines[0] == "| 2D val | seed 0 | seed 1 |"
+    assert "| chair | 61.2 | 48.0 |" in lines and "| bed | – | – |" in lines

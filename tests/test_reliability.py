@@ -6,6 +6,7 @@ The end-to-end tests launch ``train.py`` in subprocesses at the tiny scale of te
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -88,6 +89,10 @@ def test_two_simultaneous_runs_get_two_folders_and_train_the_2d_stage_once(tmp_p
     assert sum("reusing cached 2D checkpoint" in out for out in outputs) == 1
     for run_dir in runs:
         assert (run_dir / "model2d.ckpt").samefile(cached[0])  # a hard link, not a 50 MB copy
+        # the 2D model's last validation scores travel with it (JSON, val/... keys only)
+        scores = run_dir / "val_metrics_2d.json"
+        assert scores.samefile(cached[0].parent / "val_metrics_2d.json")
+        assert all(k.startswith("val/") for k in json.loads(scores.read_text()))
         assert len(list((run_dir / "csv_2d").rglob("metrics.csv"))) <= 1
 
 

@@ -20,7 +20,7 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
 from buol import stage2d_cache
-from buol.atomic import file_lock
+from buol.atomic import atomic_write, file_lock
 from buol.checkpointing import AtomicCheckpointIO, Preempted, ResumableCheckpoint
 from buol.data.datamodule import SPLITS
 from buol.lit.frozen2d import model_spec
@@ -135,6 +135,10 @@ def _fit_2d(cfg: DictConfig, datamodule, output_dir: Path, resume, model: Path) 
         datamodule.volumes = True
     _finish_loggers(loggers)
     trainer.save_checkpoint(model, weights_only=True)
+    if trainer.is_global_zero:  # the last validation of the 2D model, kept beside it
+        scores = {k: float(v) for k, v in trainer.callback_metrics.items() if k.startswith("val/")}
+        text = json.dumps(scores, indent=1, sort_keys=True)
+        atomic_write(model.parent / stage2d_cache.METRICS, lambda tmp: tmp.write_text(text))
 
 
 def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path | None:

@@ -1,8 +1,9 @@
 """The cache of trained 2D models shared by every run: ``<cache_dir>/stage2d/<key>/``.
 
 An entry folder holds ``model2d.ckpt`` (weights only, the frozen model of the 3D stage),
-``.lock`` and ``last_used`` (touched on every reuse, for pruning). Runs with the same key (same
-2D config, data, seed and 2D budget) coordinate through the lock: the first one trains and
+``val_metrics_2d.json`` (its last validation scores, such as ``val/miou_th``), ``.lock`` and
+``last_used`` (touched on every reuse, for pruning). Runs with the same key (same 2D config,
+data, seed and 2D budget) coordinate through the lock: the first one trains and
 publishes the checkpoint atomically (temporary file in the entry folder, fsync, ``os.replace``);
 the others wait on the lock, then find the entry and reuse it. A cached file that no longer loads
 is retrained and replaced, with a warning naming it.
@@ -33,6 +34,7 @@ from buol.lit.stage2d import STAGE_KEY
 
 log = logging.getLogger("buol")
 MODEL = "model2d.ckpt"
+METRICS = "val_metrics_2d.json"  # the last validation of the 2D model (val/iou/<name>, ...)
 # Data options that change neither the bytes read nor the 2D model: loader processes, batch
 # size (the stage's own batch size is in the budget), the data check, regeneration requests.
 _DATA_IGNORED = {"num_workers", "batch_size", "check", "check_workers"}
@@ -115,16 +117,19 @@ def lookup(model: Path) -> Path | None:
 
 
 def link_into(run_dir: Path, model: Path) -> Path:
-    """``<run_dir>/model2d.ckpt`` as a hard link to the cached file (no second 50 MB copy; it
-    outlives pruning of the cache); a symbolic link when the two folders are on different
-    file systems."""
-    target = run_dir / MODEL
-    target.unlink(missing_ok=True)
-    try:
-        os.link(model, target)
-    except OSError:
-        target.symlink_to(model.absolute())
-    return target
+    """``<run_dir>/model2d.ckpt`` (and ``val_metrics_2d.json``) as hard links to the cached
+    files (no second 50 MB copy; they outlive pruning of the cache); symbolic links when the two
+    folders are on different file systems."""
+    for name in (MODEL, METRICS):  # METRICS: absent in entries written before it existed
+        source, target = model.parent / name, run_dir / name
+        if name == METRICS and not source.is_file():
+            continue
+        target.unlink(missing_ok=True)
+        try:
+            os.link(source, target)
+        except OSError:
+            target.symlink_to(source.absolute())
+    return run_dir / MODEL
 
 
 def _entries(cache_dir: Path) -> list[tuple[Path, float]]:

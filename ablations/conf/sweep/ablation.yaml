@@ -1,16 +1,18 @@
 # @package _global_
 # Both ablation tables of the paper in one multirun: the four variants (Table 4) plus TD-PD with
-# category-sorted channels (Table 5), two seeds each. Every row sees the same data, budget and
-# seeds; the 2D stage is trained once per seed (cache) and shared by every row. Budget chosen so
-# the whole sweep fits about an hour on 2 CPU cores: the default 2D stage (8 epochs over 1000
-# frames, shared with `python train.py`, so seed 0 is reused from its cache), then per row 600
-# training frames of the 3D stage (75 batches of 8, one pass) and the first 104 test frames
-# (13 batches).
+# category-sorted channels (Table 5), three seeds each. Every row sees the same data, budget and
+# seeds; the 2D stage is trained once per seed (cache) and shared by every row of that seed.
+# Budget: the 2D stage for 8 epochs over 1000 frames (set here, so it does not follow changes of
+# the default budget), then per row 600 training frames of the 3D stage (75 batches of 8, one
+# pass) and the first 104 test frames (13 batches).
 #   python -m ablations.run     (= make ablations)
 defaults:
   - override /logger: default
 sweep_name: ablation
 budget:
+  stage2d:
+    max_epochs: 8
+    check_val_every_n_epoch: 2
   stage3d:
     max_epochs: 1
     limit_train_batches: 75
@@ -20,5 +22,5 @@ hydra:
   mode: MULTIRUN
   sweeper:
     params:
-      seed: 0,1
+      seed: 0,1,2
       +row: td_pd_random,td_pd_category,bu_3d,bu,buol
