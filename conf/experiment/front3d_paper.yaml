@@ -26,6 +26,7 @@ model:
       depth_head: 128
       depth_mff_project: null
     loss:
+      semantic_top_k: 1.0  # plain CE, as in BUOL's code
       depth: 10.0
       gradient: 10.0
       normal: 10.0

@@ -22,6 +22,10 @@ loss:
   gradient: 1.0
   normal: 1.0
   occupancy: 0.1
+  # Panoptic-DeepLab's hard-pixel mining (the CE of the 20 % hardest pixels): from scratch on
+  # the CPU the plain CE of BUOL's code left every thing class below 10 % IoU after 2 epochs
+  # (val thing mIoU 1.1 %), the stuff pixels dominating it; experiment=front3d_paper sets 1.0.
+  semantic_top_k: 0.2
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true
