@@ -65,7 +65,10 @@ def test_ablation_sweep_config_covers_both_tables():
     assert cfg.model.name == "td_pd" and cfg.row_name == "td_pd_category"
     assert cfg.model.stage3d.lifting.assignment == "category"
     params = cfg.hydra.sweeper.params
-    assert params.seed == "0,1"
+    assert params.seed == "0,1,2"
+    # the 2D budget is the sweep's own, so a change of the default does not move it
+    assert OmegaConf.to_container(cfg.budget.stage2d) == {"max_epochs": 8,
+                                                           "check_val_every_n_epoch": 2}
     assert set(params["+row"].split(",")) == {
         "td_pd_random",
         "td_pd_category",
