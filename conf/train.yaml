@@ -37,13 +37,12 @@ checkpoint:
 callbacks: {}
 
 # Training budget per stage (merged into the trainer config of that stage).
-# Default: about 15 minutes on 2 CPU cores for the synthetic benchmark (see README). The 2D
-# model learns from scratch: its thing categories only appear after ~4 epochs (val thing mIoU
-# 0.7 % after 2 epochs, 22.5 % after 8, measured), so most of the budget goes to the 2D stage,
-# which is cached and paid once per seed.
+# The 2D model learns from scratch; with generator version 3 and hard-pixel mining its val thing
+# mIoU was 44.6 % after 2 epochs and 78.1 % after 4 (seed 0, an 8-epoch run), so 4 epochs here;
+# the ablation sweep pins its own 8. The 2D stage is cached and paid once per seed.
 budget:
   stage2d:
-    max_epochs: 8
+    max_epochs: 4
     check_val_every_n_epoch: 2
   stage3d:
     max_epochs: 1
