@@ -75,7 +75,10 @@ def stats(runs: dict[int, dict[str, float]], key: str) -> tuple[float, float, in
 
 
 def _cell(s: tuple[float, float, int] | None) -> str:
-    return "–" if s is None else f"{s[0]:.2f} ± {s[1]:.2f}"
+    """mean ± std over seeds; one seed has no spread, so its value stands alone."""
+    if s is None:
+        return "–"
+    return f"{s[0]:.2f}" if s[2] == 1 else f"{s[0]:.2f} ± {s[1]:.2f}"
 
 
 def _paper(value: float | None) -> str:
@@ -150,7 +153,7 @@ def orderings(runs: dict, claims: tuple = paper.ORDERINGS) -> list[str]:
             verdict = "mixed: holds in some seeds, not in others"
         per_seed = ", ".join(f"seed {s}: {g:+.2f}" for s, g in gaps.items())
         lines.append(
-            f"- {what}: **{verdict}** — {a[0]:.2f} ± {a[1]:.2f} vs {b[0]:.2f} ± {b[1]:.2f} PRQ; "
+            f"- {what}: **{verdict}** — {_cell(a)} vs {_cell(b)} PRQ; "
             f"paired gap {statistics.fmean(values):+.2f} ({per_seed})"
         )
     return lines
