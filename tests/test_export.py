@@ -204,3 +204,25 @@ def test_ply_round_trip_keeps_colours(tmp_path):
     assert {tuple(c) for c in back.visual.vertex_colors[:, :3].tolist()} == {
         tuple(INSTANCE_COLORS[1].tolist())
     }
+
+
+def test_a_distance_field_above_the_level_is_reported(tmp_path, caplog):
+    """A prediction whose df never drops below ``level`` has labels but no mesh: the export
+    still writes every file and says which level would give a mesh."""
+    grid = FrustumGrid(Intrinsics(55.4, 55.4, 31.5, 23.5, 64, 48), grid_size=32, voxel_size=0.24)
+    semantic = np.zeros(grid.shape, np.int64)
+    semantic[10:20, 10:20, 12] = 10
+    geometry = np.where(semantic > 0, 0.57, 3.0).astype(np.float32)
+    common = dict(grid=grid, things=tuple(range(1, 10)), image=np.zeros((48, 64, 3), np.uint8),
+                  panoptic2d=(np.zeros((24, 32), int), np.zeros((24, 32), int)),
+                  depth=np.ones((24, 32), np.float32), meta={})  # fmt: skip
+    volumes = {"semantic": semantic, "instance": semantic * 0, "geometry": geometry}
+    with caplog.at_level("WARNING", logger="buol.export.writer"):
+        written = export_frame(tmp_path, "f", volumes=volumes, level=0.5, **common)
+    assert "100 labelled voxels but no mesh at level=0.5" in caplog.text
+    assert "smallest distance is 0.57" in caplog.text and "level=1.0" in caplog.text
+    assert all(p.is_file() for p in written.values())
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="buol.export.writer"):
+        export_frame(tmp_path / "one", "f", volumes=volumes, level=1.0, **common)
+    assert "no mesh" not in caplog.text

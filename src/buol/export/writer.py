@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import os
 from contextlib import ExitStack
 from pathlib import Path
@@ -24,6 +25,8 @@ from buol.export.palette import palette_table
 from buol.export.preview import preview_png
 from buol.export.segments import segment_table
 from buol.geometry import FrustumGrid
+
+log = logging.getLogger(__name__)
 
 
 def output_paths(out_dir: Path, name: str) -> dict[str, Path]:
@@ -74,6 +77,13 @@ def export_frame(
     mesh = None
     if meshes or preview:
         mesh = surface_mesh(geometry, semantic, instance, grid, level=level)
+        labelled = semantic > 0
+        if not len(mesh.vertices) and labelled.any():  # e.g. a prediction whose df stays > level
+            log.warning(
+                "%s: %d labelled voxels but no mesh at level=%s voxels (their smallest distance "
+                "is %.2f voxels); pass level=1.0 for meshes and a 3D preview",
+                name, int(labelled.sum()), level, float(geometry[labelled].min()),
+            )  # fmt: skip
     if meshes:
         blobs["semantic_ply"] = mesh.trimesh("semantic").export(file_type="ply")
         blobs["instances_ply"] = mesh.trimesh("instance").export(file_type="ply")
