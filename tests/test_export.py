@@ -101,14 +101,21 @@ def test_preview_is_a_full_size_picture(tiny_gt):
     assert len(np.unique(packed)) > 100  # panels drawn, not blank
 
 
-def test_a_failing_export_leaves_no_file(tmp_path):
+def _wall_patch(distance: float) -> tuple[np.ndarray, np.ndarray, dict]:
+    """A 10 x 10 wall patch at ``distance`` voxels in a small grid: (semantic, geometry, the
+    other ``export_frame`` arguments)."""
     grid = FrustumGrid(Intrinsics(55.4, 55.4, 31.5, 23.5, 64, 48), grid_size=32, voxel_size=0.24)
     semantic = np.zeros(grid.shape, np.int64)
     semantic[10:20, 10:20, 12] = 10
-    geometry = np.where(semantic > 0, 0.2, 3.0).astype(np.float32)
+    geometry = np.where(semantic > 0, distance, 3.0).astype(np.float32)
     common = dict(grid=grid, things=tuple(range(1, 10)), image=np.zeros((48, 64, 3), np.uint8),
                   panoptic2d=(np.zeros((24, 32), int), np.zeros((24, 32), int)),
                   depth=np.ones((24, 32), np.float32), meta={})  # fmt: skip
+    return semantic, geometry, common
+
+
+def test_a_failing_export_leaves_no_file(tmp_path):
+    semantic, geometry, common = _wall_patch(0.2)
     bad = {"semantic": semantic + 20, "instance": semantic * 0, "geometry": geometry}
     with pytest.raises(ValueError, match="categories must be 0..12"):
         export_frame(tmp_path, "scene/frame", volumes=bad, **common)
@@ -209,13 +216,7 @@ def test_ply_round_trip_keeps_colours(tmp_path):
 def test_a_distance_field_above_the_level_is_reported(tmp_path, caplog):
     """A prediction whose df never drops below ``level`` has labels but no mesh: the export
     still writes every file and says which level would give a mesh."""
-    grid = FrustumGrid(Intrinsics(55.4, 55.4, 31.5, 23.5, 64, 48), grid_size=32, voxel_size=0.24)
-    semantic = np.zeros(grid.shape, np.int64)
-    semantic[10:20, 10:20, 12] = 10
-    geometry = np.where(semantic > 0, 0.57, 3.0).astype(np.float32)
-    common = dict(grid=grid, things=tuple(range(1, 10)), image=np.zeros((48, 64, 3), np.uint8),
-                  panoptic2d=(np.zeros((24, 32), int), np.zeros((24, 32), int)),
-                  depth=np.ones((24, 32), np.float32), meta={})  # fmt: skip
+    semantic, geometry, common = _wall_patch(0.57)
     volumes = {"semantic": semantic, "instance": semantic * 0, "geometry": geometry}
     with caplog.at_level("WARNING", logger="buol.export.writer"):
         written = export_frame(tmp_path, "f", volumes=volumes, level=0.5, **common)

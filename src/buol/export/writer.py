@@ -77,8 +77,8 @@ def export_frame(
     mesh = None
     if meshes or preview:
         mesh = surface_mesh(geometry, semantic, instance, grid, level=level)
-        labelled = semantic > 0
-        if not len(mesh.vertices) and labelled.any():  # e.g. a prediction whose df stays > level
+        # e.g. a prediction whose df stays above level; labels are only counted then
+        if not len(mesh.vertices) and (labelled := semantic > 0).any():
             log.warning(
                 "%s: %d labelled voxels but no mesh at level=%s voxels (their smallest distance "
                 "is %.2f voxels); pass level=1.0 for meshes and a 3D preview",
