@@ -1,6 +1,9 @@
 """Collect an ablation sweep and render the paper's tables: ours (mean ± std over seeds) vs paper.
 
-    python -m ablations.report [--sweep outputs/ablation/<time>] [--out ablations/results]
+    python -m ablations.report [--sweep outputs/ablation/<time> ...] [--out ablations/results]
+
+Several ``--sweep`` folders are merged (e.g. one sweep per seed, run on different machines or
+side by side); a row and seed found in two of them is an error, never a silent pick.
 
 Writes ``tables.md``, ``summary.csv``, ``per_category.csv``, ``runs.csv`` and one PNG bar
 chart of PRQ by category per variant (plus ``prq_by_category.png`` with all variants).
@@ -21,10 +24,17 @@ from ablations import paper
 METRICS = ("prq", "rsq", "rrq", "prq_th", "prq_st")
 
 
-def collect(sweep: Path) -> dict[str, dict[int, dict[str, float]]]:
+def _jobs(sweeps: list[Path], name: str) -> list[Path]:
+    """``<sweep>/<job>/<name>`` of every sweep, in order."""
+    return [path for sweep in sweeps for path in sorted(sweep.glob(f"*/{name}"))]
+
+
+def collect(sweeps: Path | list[Path]) -> dict[str, dict[int, dict[str, float]]]:
     """row -> seed -> test metrics (without the ``test/`` prefix) of every finished job."""
+    sweeps = [sweeps] if isinstance(sweeps, Path) else list(sweeps)
     runs: dict[str, dict[int, dict[str, float]]] = {}
-    for cfg_path in sorted(sweep.glob("*/.hydra/config.yaml")):
+    seen: dict[tuple[str, int], Path] = {}
+    for cfg_path in _jobs(sweeps, ".hydra/config.yaml"):
         job = cfg_path.parent.parent
         metrics_path = job / "test_metrics.json"
         if not metrics_path.is_file():
@@ -32,19 +42,27 @@ def collect(sweep: Path) -> dict[str, dict[int, dict[str, float]]]:
         cfg = OmegaConf.load(cfg_path)
         row = cfg.get("row_name") or cfg.model.name
         metrics = json.loads(metrics_path.read_text())
+        if (row, int(cfg.seed)) in seen:
+            raise ValueError(
+                f"row {row!r} seed {cfg.seed} finished twice: {seen[row, int(cfg.seed)]} and "
+                f"{job}; pass sweeps that do not overlap"
+            )
+        seen[row, int(cfg.seed)] = job
         runs.setdefault(row, {})[int(cfg.seed)] = {
             k.removeprefix("test/"): float(v) for k, v in metrics.items()
         }
     if not runs:
-        raise FileNotFoundError(f"no finished runs (test_metrics.json) under {sweep}")
+        where = ", ".join(str(s) for s in sweeps)
+        raise FileNotFoundError(f"no finished runs (test_metrics.json) under {where}")
     return runs
 
 
-def collect_2d(sweep: Path) -> dict[int, dict[str, float]]:
+def collect_2d(sweeps: Path | list[Path]) -> dict[int, dict[str, float]]:
     """seed -> the last validation scores of that seed's 2D model (``val_metrics_2d.json``,
     linked into every job folder from the 2D cache; the first job found per seed)."""
+    sweeps = [sweeps] if isinstance(sweeps, Path) else list(sweeps)
     out: dict[int, dict[str, float]] = {}
-    for scores in sorted(sweep.glob("*/val_metrics_2d.json")):
+    for scores in _jobs(sweeps, "val_metrics_2d.json"):
         seed = int(OmegaConf.load(scores.parent / ".hydra" / "config.yaml").seed)
         values = json.loads(scores.read_text())
         if values and seed not in out:
@@ -253,12 +271,14 @@ def prior_section(runs: dict) -> list[str]:
     ]
 
 
-def render(sweep: Path, out: Path) -> str:
-    runs = collect(sweep)
+def render(sweeps: Path | list[Path], out: Path) -> str:
+    sweeps = [sweeps] if isinstance(sweeps, Path) else list(sweeps)
+    runs = collect(sweeps)
     out.mkdir(parents=True, exist_ok=True)
     seeds = sorted({s for r in runs.values() for s in r})
+    where = ", ".join(f"`{s}`" for s in sweeps)
     head = [
-        f"# Ablations on the synthetic benchmark (sweep `{sweep}`)",
+        f"# Ablations on the synthetic benchmark (sweep{'s' if len(sweeps) > 1 else ''} {where})",
         "",
         f"Seeds: {seeds}. Values: mean ± std over seeds, in %; paper values are 3D-Front.",
         "",
@@ -266,7 +286,7 @@ def render(sweep: Path, out: Path) -> str:
     text = head + (prior_section(runs) if any(r in runs for r in paper.PRIOR_ROWS) else [])
     if any(r in runs for r in paper.VARIANT_ROWS + paper.ASSIGNMENT_ROWS):
         text += ["## The 2D stage (IoU in % on the val split, last validation)", "",
-                 *stage2d_table(collect_2d(sweep)), ""]
+                 *stage2d_table(collect_2d(sweeps)), ""]
         text += paper_sections(runs)
     markdown = "\n".join(text)
     (out / "tables.md").write_text(markdown)
@@ -319,13 +339,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--sweep",
         type=Path,
+        nargs="+",
+        action="extend",
         default=None,
-        help="multirun folder (default: newest under outputs/ablation)",
+        help="multirun folder(s), merged (default: newest under outputs/ablation)",
     )
     parser.add_argument("--out", type=Path, default=Path("ablations/results"))
     args = parser.parse_args(argv)
-    sweep = args.sweep or latest_sweep(Path("outputs/ablation"))
-    print(render(sweep, args.out))
+    sweeps = args.sweep or [latest_sweep(Path("outputs/ablation"))]
+    print(render(sweeps, args.out))
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -61,22 +62,44 @@ def test_orderings_compare_rows_seed_by_seed():
     assert "not measured (missing runs)" in lines["category-sorted beats random instance channels"]
 
 
+def _finished_job(job: Path, row: str, seed: int, prq: float) -> None:
+    """A job folder as a finished sweep job leaves it: its config and its test metrics."""
+    (job / ".hydra").mkdir(parents=True)
+    config = f"row_name: {row}\nseed: {seed}\nmodel: {{name: x}}\n"
+    (job / ".hydra" / "config.yaml").write_text(config)
+    metrics = {f"test/{k}": prq for k in ("prq", "rsq", "rrq", "prq_th", "prq_st")}
+    (job / "test_metrics.json").write_text(json.dumps(metrics))
+
+
+def test_sweeps_run_apart_are_merged_and_an_overlap_is_refused(tmp_path):
+    """One sweep per seed (side by side or on two machines) gives one report over all seeds."""
+    import pytest
+
+    from ablations.report import collect
+
+    for seed, (bu, buol) in enumerate([(20.0, 22.0), (18.0, 21.0)]):
+        _finished_job(tmp_path / f"seed{seed}" / "0_bu", "bu", seed, bu)
+        _finished_job(tmp_path / f"seed{seed}" / "1_buol", "buol", seed, buol)
+    out = tmp_path / "out"
+    sweeps = [str(tmp_path / "seed0"), str(tmp_path / "seed1")]
+    assert report_main(["--sweep", *sweeps, "--out", str(out)]) == 0
+    tables = (out / "tables.md").read_text()
+    assert "Seeds: [0, 1]" in tables
+    assert "seed 0: +2.00, seed 1: +3.00" in tables
+    _finished_job(tmp_path / "again" / "0_bu", "bu", 1, 30.0)
+    with pytest.raises(ValueError, match="row 'bu' seed 1 finished twice: .*seed1/0_bu"):
+        collect([tmp_path / "seed1", tmp_path / "again"])
+
+
 def test_prior_sweep_report_has_only_the_prior_section(tmp_path):
     """A sweep of the prior A/B rows renders its own table and paired comparisons."""
-    import json
-
     from ablations.report import render
 
     values = {"bu_gt2d": (60.0, 58.0), "bu_gt2d_noprior": (55.0, 57.0),
               "buol_gt2d": (66.0, 62.0), "buol_gt2d_noprior": (61.0, 63.0)}
     for n, (row, prqs) in enumerate(values.items()):
         for seed, prq in enumerate(prqs):
-            job = tmp_path / "sweep" / f"{n}_{seed}"
-            (job / ".hydra").mkdir(parents=True)
-            (job / ".hydra" / "config.yaml").write_text(
-                f"row_name: {row}\nseed: {seed}\nmodel: {{name: x}}\n")
-            metrics = {f"test/{k}": prq for k in ("prq", "rsq", "rrq", "prq_th", "prq_st")}
-            (job / "test_metrics.json").write_text(json.dumps(metrics))
+            _finished_job(tmp_path / "sweep" / f"{n}_{seed}", row, seed, prq)
     tables = render(tmp_path / "sweep", tmp_path / "out")
     assert "## The semantic prior on ground-truth 2D" in tables
     assert "Table 4" not in tables
@@ -89,8 +112,6 @@ def test_prior_sweep_report_has_only_the_prior_section(tmp_path):
 
 
 def test_2d_scores_are_reported_per_seed(tmp_path):
-    import json
-
     from ablations.report import collect_2d, stage2d_table
 
     for seed, chair in ((0, 61.25), (1, 48.0)):
