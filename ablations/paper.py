@@ -16,8 +16,14 @@ ROWS = {
     "buol_gt2d": {"label": "BUOL, GT 2D, prior", "lifted": "Semantics", "assignment": "category"},
     "buol_gt2d_noprior": {"label": "BUOL, GT 2D, no prior", "lifted": "Semantics",
                           "assignment": "category"},
+    # Trained 2D semantics and centers, ground-truth depth and multi-plane occupancy
+    # (ablations/conf/sweep/geometry.yaml; not in the paper): what the 2D depth error costs.
+    "bu_gtgeom": {"label": "BU, GT geometry", "lifted": "Semantics", "assignment": "category"},
+    "buol_gtgeom": {"label": "BUOL, GT geometry", "lifted": "Semantics",
+                    "assignment": "category"},
 }
 PRIOR_ROWS = ("bu_gt2d", "bu_gt2d_noprior", "buol_gt2d", "buol_gt2d_noprior")
+GEOMETRY_ROWS = ("bu", "buol", "bu_gtgeom", "buol_gtgeom")
 VARIANT_ROWS = ("td_pd_random", "bu_3d", "bu", "buol")  # Table 4
 ASSIGNMENT_ROWS = ("td_pd_random", "td_pd_category", "bu")  # Table 5
 
@@ -79,4 +85,17 @@ PRIOR_ORDERINGS = (
     ("buol_gt2d_noprior", "bu_gt2d_noprior", "BUOL > BU on GT 2D, without the prior"),
     ("bu_gt2d", "bu_gt2d_noprior", "the prior helps BU (GT 2D)"),
     ("buol_gt2d", "buol_gt2d_noprior", "the prior helps BUOL (GT 2D)"),
+)
+# Paired comparisons of the geometry diagnostic (trained 2D vs GT depth and occupancy).
+GEOMETRY_ORDERINGS = (
+    ("buol_gtgeom", "bu_gtgeom", "BUOL > BU with ground-truth geometry"),
+    ("bu_gtgeom", "bu", "ground-truth geometry helps BU"),
+    ("buol_gtgeom", "buol", "ground-truth geometry helps BUOL"),
+)
+# Sections of the report beside the paper's tables: (title, rows, comparisons); one is shown
+# when a run of one of its own rows (those not in the paper) is there.
+DIAGNOSTICS = (
+    ("The semantic prior on ground-truth 2D (not in the paper)", PRIOR_ROWS, PRIOR_ORDERINGS),
+    ("Trained 2D semantics on ground-truth geometry (not in the paper)", GEOMETRY_ROWS,
+     GEOMETRY_ORDERINGS),
 )

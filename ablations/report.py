@@ -259,16 +259,15 @@ def plot(runs: dict, out: Path) -> list[Path]:
     return paths + [out / "prq_by_category.png"]
 
 
-def prior_section(runs: dict) -> list[str]:
-    """The semantic prior's A/B on ground-truth 2D: table and paired comparisons."""
-    return [
-        "## The semantic prior on ground-truth 2D (not in the paper)",
-        "",
-        *summary_table(runs, paper.PRIOR_ROWS, METRICS, "Method"),
-        "",
-        *orderings(runs, paper.PRIOR_ORDERINGS),
-        "",
-    ]
+def diagnostic_sections(runs: dict) -> list[str]:
+    """The sweeps beside the paper's tables (``paper.DIAGNOSTICS``) that have runs here:
+    a table of their rows and their paired comparisons."""
+    text = []
+    for title, rows, claims in paper.DIAGNOSTICS:
+        if any(r in runs for r in rows if r not in paper.SUMMARY):
+            text += [f"## {title}", "", *summary_table(runs, rows, METRICS, "Method"), "",
+                     *orderings(runs, claims), ""]
+    return text
 
 
 def render(sweeps: Path | list[Path], out: Path) -> str:
@@ -283,7 +282,7 @@ def render(sweeps: Path | list[Path], out: Path) -> str:
         f"Seeds: {seeds}. Values: mean ± std over seeds, in %; paper values are 3D-Front.",
         "",
     ]
-    text = head + (prior_section(runs) if any(r in runs for r in paper.PRIOR_ROWS) else [])
+    text = head + diagnostic_sections(runs)
     if any(r in runs for r in paper.VARIANT_ROWS + paper.ASSIGNMENT_ROWS):
         text += ["## The 2D stage (IoU in % on the val split, last validation)", "",
                  *stage2d_table(collect_2d(sweeps)), ""]

@@ -80,12 +80,18 @@ def test_sweeps_run_apart_are_merged_and_an_overlap_is_refused(tmp_path):
     for seed, (bu, buol) in enumerate([(20.0, 22.0), (18.0, 21.0)]):
         _finished_job(tmp_path / f"seed{seed}" / "0_bu", "bu", seed, bu)
         _finished_job(tmp_path / f"seed{seed}" / "1_buol", "buol", seed, buol)
+    _finished_job(tmp_path / "geometry" / "0_bu_gtgeom", "bu_gtgeom", 0, 25.0)
     out = tmp_path / "out"
-    sweeps = [str(tmp_path / "seed0"), str(tmp_path / "seed1")]
+    sweeps = [str(tmp_path / "seed0"), str(tmp_path / "seed1"), str(tmp_path / "geometry")]
     assert report_main(["--sweep", *sweeps, "--out", str(out)]) == 0
     tables = (out / "tables.md").read_text()
     assert "Seeds: [0, 1]" in tables
     assert "seed 0: +2.00, seed 1: +3.00" in tables
+    # the geometry diagnostic pairs its row with the ablation sweep's row of the same seed
+    assert "## Trained 2D semantics on ground-truth geometry" in tables
+    helps = next(x for x in tables.splitlines() if "ground-truth geometry helps BU:" in x)
+    assert "seed 0: +5.00" in helps
+    assert "semantic prior on ground-truth 2D" not in tables
     _finished_job(tmp_path / "again" / "0_bu", "bu", 1, 30.0)
     with pytest.raises(ValueError, match="row 'bu' seed 1 finished twice: .*seed1/0_bu"):
         collect([tmp_path / "seed1", tmp_path / "again"])
@@ -102,7 +108,7 @@ def test_prior_sweep_report_has_only_the_prior_section(tmp_path):
             _finished_job(tmp_path / "sweep" / f"{n}_{seed}", row, seed, prq)
     tables = render(tmp_path / "sweep", tmp_path / "out")
     assert "## The semantic prior on ground-truth 2D" in tables
-    assert "Table 4" not in tables
+    assert "Table 4" not in tables and "ground-truth geometry" not in tables
     lines = tables.splitlines()
     bu = next(x for x in lines if "the prior helps BU (GT 2D)" in x)
     assert "**holds in both seeds**" in bu and "seed 0: +5.00, seed 1: +1.00" in bu

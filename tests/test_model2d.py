@@ -10,7 +10,7 @@ import torchvision
 
 from buol.models import Loss2D, Model2D
 from buol.models.losses2d import depth_gradients
-from buol.models.oracle2d import oracle_outputs
+from buol.models.oracle2d import oracle_keys, oracle_outputs, with_ground_truth
 
 TINY = {  # a still smaller model than the CPU default, for the gradient tests
     "semantic_aspp": 16,
@@ -336,3 +336,26 @@ def test_oracle_outputs_reproduce_the_targets_and_have_near_zero_loss() -> None:
     assert losses["loss_offset2d"] == 0 and losses["loss_occupancy2d"] < 1e-3
     with pytest.raises(ValueError, match="num_classes=4"):
         oracle_outputs(batch, num_classes=4)
+
+
+def test_a_partial_oracle_replaces_only_the_named_outputs() -> None:
+    """oracle2d=[depth,occupancy2d]: geometry from ground truth, semantics from the model."""
+    batch = _random_batch(2, 6, 7, 4)
+    truth = oracle_outputs(batch, num_classes=13)
+    predicted = {k: torch.full_like(v, 0.5) for k, v in truth.items()}
+    keys = oracle_keys(["depth", "occupancy2d", "depth"])
+    assert keys == ("depth", "occupancy2d")
+    mixed = with_ground_truth(predicted, batch, keys, num_classes=13)
+    assert torch.equal(mixed["depth"][:, 0], batch["depth"])
+    assert torch.equal(mixed["occupancy2d"] > 0, batch["occupancy2d"] > 0.5)
+    for kept in ("semantic2d", "center2d", "offset2d"):
+        assert mixed[kept] is predicted[kept]
+    full = with_ground_truth(None, batch, oracle_keys(True), num_classes=13)
+    assert torch.equal(full["semantic2d"], truth["semantic2d"])
+    assert oracle_keys(False) == () and oracle_keys(None) == ()
+    with pytest.raises(ValueError, match=r"unknown 2D outputs \['depht'\]"):
+        oracle_keys(["depht"])
+    with pytest.raises(ValueError, match="oracle2d='depth'"):
+        oracle_keys("depth")
+    with pytest.raises(ValueError, match="replaces only some 2D outputs"):
+        with_ground_truth(None, batch, keys, num_classes=13)

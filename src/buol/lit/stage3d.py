@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import lightning as L
@@ -25,7 +25,8 @@ from buol.models.grouping2d import panoptic2d
 from buol.models.grouping3d import scaled_min_segment_voxels
 from buol.models.grouping3d_merge import panoptic_from_outputs
 from buol.models.instance_channels import instance_channel_targets
-from buol.models.oracle2d import oracle_outputs
+from buol.models.oracle2d import KEYS as ORACLE_KEYS
+from buol.models.oracle2d import oracle_keys, with_ground_truth
 
 Grouping = Literal["centers2d", "centers3d", "channels"]
 
@@ -47,7 +48,8 @@ class Stage3D(L.LightningModule):
         dataset: class table name (``"front3d"`` or ``"matterport"``).
         num_samples: sample predictions logged to wandb per evaluation.
         oracle2d: lift the ground-truth 2D targets instead of the 2D model's predictions
-            (``buol.models.oracle2d``): the 3D stage's upper bound, a diagnostic.
+            (``buol.models.oracle2d``): the 3D stage's upper bound, a diagnostic. A list of
+            2D outputs (e.g. ``["depth", "occupancy2d"]``) replaces only those.
         model2d_config: filled in automatically; stored so the checkpoint is self-contained.
     """
 
@@ -66,7 +68,7 @@ class Stage3D(L.LightningModule):
         dataset: str = "front3d",
         num_samples: int = 4,
         model2d_config: dict | None = None,
-        oracle2d: bool = False,
+        oracle2d: bool | Sequence[str] = False,
         **_: Any,
     ) -> None:
         super().__init__()
@@ -93,7 +95,7 @@ class Stage3D(L.LightningModule):
         self.classes = get_class_table(dataset)
         self.val_prq, self.test_prq = metric(), metric()
         self.num_samples = num_samples
-        self.oracle2d = oracle2d
+        self.oracle2d = oracle_keys(oracle2d)  # () for none, ORACLE_KEYS for all
         self._samples: list = []
 
     # ------------------------------------------------------------------ forward
@@ -125,12 +127,20 @@ class Stage3D(L.LightningModule):
             classes[b, 1 : len(p.classes) + 1] = p.classes
         return instance2d, classes
 
+    def outputs2d(self, image: Tensor, batch: dict | None) -> dict[str, Tensor]:
+        """The frozen 2D model's outputs on (B, 3, H, W) ``image``, with those that
+        ``oracle2d`` names taken from ``batch``'s ground truth instead."""
+        if not self.oracle2d:
+            return self.model2d(image)
+        if batch is None:
+            raise ValueError("oracle2d lifts ground-truth 2D: it needs the dataset batch")
+        full = set(self.oracle2d) == set(ORACLE_KEYS)
+        predicted = None if full else self.model2d(image)
+        return with_ground_truth(predicted, batch, self.oracle2d, num_classes=NUM_LOGITS)
+
     def model_step(self, batch: dict) -> tuple[dict[str, Tensor], dict[str, Any]]:
         with torch.no_grad():
-            if self.oracle2d:
-                out2d = oracle_outputs(batch, num_classes=NUM_LOGITS)
-            else:
-                out2d = self.model2d(batch["image"])
+            out2d = self.outputs2d(batch["image"], batch)
         pan2d = self._panoptic2d(out2d) if self.needs_panoptic2d else None
         extra = {}
         if self.lifting.mode == "instance":

@@ -1,15 +1,34 @@
 """Ground-truth 2D priors in the 2D model's output format: the 3D stage's upper bound.
 
 Feeding these to the lifting instead of the frozen 2D model's predictions measures how much
-PRQ the 3D stage loses to 2D errors (``model.stage3d.oracle2d=true``).
+PRQ the 3D stage loses to 2D errors (``model.stage3d.oracle2d=true``). Replacing only some
+outputs (``model.stage3d.oracle2d=[depth,occupancy2d]``: the geometry from ground truth, the
+semantics and centers from the 2D model) says which 2D error costs the PRQ.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import torch.nn.functional as F
 from torch import Tensor
 
 IGNORE = 255
+KEYS = ("semantic2d", "center2d", "offset2d", "depth", "occupancy2d")
+
+
+def oracle_keys(option: bool | Sequence[str] | None) -> tuple[str, ...]:
+    """The 2D outputs that ``oracle2d`` replaces by ground truth: all (true), none (false or
+    null), or the listed ones (a subset of ``KEYS``)."""
+    if option is None or isinstance(option, bool):
+        return KEYS if option else ()
+    if isinstance(option, str):
+        raise ValueError(f"oracle2d={option!r}: give true, false or a list of {list(KEYS)}")
+    keys = tuple(dict.fromkeys(str(k) for k in option))
+    unknown = [k for k in keys if k not in KEYS]
+    if unknown:
+        raise ValueError(f"oracle2d: unknown 2D outputs {unknown}; choose from {list(KEYS)}")
+    return keys
 
 
 def oracle_outputs(
@@ -40,3 +59,20 @@ def oracle_outputs(
         "depth": batch["depth"].float().unsqueeze(1),
         "occupancy2d": (2 * batch["occupancy2d"].float() - 1) * confidence,
     }
+
+
+def with_ground_truth(
+    predicted: dict[str, Tensor] | None,
+    batch: dict[str, Tensor],
+    keys: Sequence[str],
+    *,
+    num_classes: int,
+) -> dict[str, Tensor]:
+    """``predicted`` with the outputs named in ``keys`` replaced by ``oracle_outputs(batch)``
+    (``predicted`` may be None when ``keys`` names all of ``KEYS``)."""
+    oracle = oracle_outputs(batch, num_classes=num_classes)
+    if predicted is None:
+        if set(keys) != set(KEYS):
+            raise ValueError(f"oracle2d={list(keys)} replaces only some 2D outputs: give them")
+        return oracle
+    return {**predicted, **{k: oracle[k] for k in keys}}

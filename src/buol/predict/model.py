@@ -15,10 +15,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor
 
-from buol.classes import NUM_LOGITS
 from buol.lit.frozen2d import model_spec
 from buol.lit.stage2d import STAGE_KEY
-from buol.models.oracle2d import oracle_outputs
 
 AUTOCAST = {"bf16-mixed": torch.bfloat16, "16-mixed": torch.float16}
 FULL = ("32-true", "32", "64-true", "64")
@@ -109,15 +107,12 @@ def infer(module, image: Tensor, intrinsic: Tensor, batch: dict | None = None) -
         (G, G, G) float32 TDF in voxels (``Stage3D.predict_panoptic``); ``pan2d``: per frame
         ``Panoptic2D``; ``depth``: (B, h, w) float metres.
     """
-    if module.oracle2d:
-        if batch is None:
-            raise CheckpointError(
-                "this checkpoint lifts ground-truth 2D (model.stage3d."
-                "oracle2d=true): it predicts dataset frames only (input=data)"
-            )
-        out2d = oracle_outputs(batch, num_classes=NUM_LOGITS)
-    else:
-        out2d = module.model2d(image)
+    if module.oracle2d and batch is None:
+        raise CheckpointError(
+            "this checkpoint lifts ground-truth 2D (model.stage3d."
+            "oracle2d=true): it predicts dataset frames only (input=data)"
+        )
+    out2d = module.outputs2d(image, batch)
     pan2d = module._panoptic2d(out2d)  # also for grouping=centers3d: the preview shows it
     extra = {}
     if module.lifting.mode == "instance":
