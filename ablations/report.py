@@ -282,11 +282,12 @@ def render(sweeps: Path | list[Path], out: Path) -> str:
         f"Seeds: {seeds}. Values: mean ± std over seeds, in %; paper values are 3D-Front.",
         "",
     ]
-    text = head + diagnostic_sections(runs)
+    text = list(head)
     if any(r in runs for r in paper.VARIANT_ROWS + paper.ASSIGNMENT_ROWS):
         text += ["## The 2D stage (IoU in % on the val split, last validation)", "",
                  *stage2d_table(collect_2d(sweeps)), ""]
         text += paper_sections(runs)
+    text += diagnostic_sections(runs)  # after the paper's tables, which they help to read
     markdown = "\n".join(text)
     (out / "tables.md").write_text(markdown)
     write_csvs(runs, out)
