@@ -13,61 +13,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import statistics
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
 from ablations import paper
+from ablations.collect import as_list, collect, collect_2d
 
 METRICS = ("prq", "rsq", "rrq", "prq_th", "prq_st")
-
-
-def _jobs(sweeps: list[Path], name: str) -> list[Path]:
-    """``<sweep>/<job>/<name>`` of every sweep, in order."""
-    return [path for sweep in sweeps for path in sorted(sweep.glob(f"*/{name}"))]
-
-
-def collect(sweeps: Path | list[Path]) -> dict[str, dict[int, dict[str, float]]]:
-    """row -> seed -> test metrics (without the ``test/`` prefix) of every finished job."""
-    sweeps = [sweeps] if isinstance(sweeps, Path) else list(sweeps)
-    runs: dict[str, dict[int, dict[str, float]]] = {}
-    seen: dict[tuple[str, int], Path] = {}
-    for cfg_path in _jobs(sweeps, ".hydra/config.yaml"):
-        job = cfg_path.parent.parent
-        metrics_path = job / "test_metrics.json"
-        if not metrics_path.is_file():
-            continue  # unfinished or failed job: reported as missing, never as a number
-        cfg = OmegaConf.load(cfg_path)
-        row = cfg.get("row_name") or cfg.model.name
-        metrics = json.loads(metrics_path.read_text())
-        if (row, int(cfg.seed)) in seen:
-            raise ValueError(
-                f"row {row!r} seed {cfg.seed} finished twice: {seen[row, int(cfg.seed)]} and "
-                f"{job}; pass sweeps that do not overlap"
-            )
-        seen[row, int(cfg.seed)] = job
-        runs.setdefault(row, {})[int(cfg.seed)] = {
-            k.removeprefix("test/"): float(v) for k, v in metrics.items()
-        }
-    if not runs:
-        where = ", ".join(str(s) for s in sweeps)
-        raise FileNotFoundError(f"no finished runs (test_metrics.json) under {where}")
-    return runs
-
-
-def collect_2d(sweeps: Path | list[Path]) -> dict[int, dict[str, float]]:
-    """seed -> the last validation scores of that seed's 2D model (``val_metrics_2d.json``,
-    linked into every job folder from the 2D cache; the first job found per seed)."""
-    sweeps = [sweeps] if isinstance(sweeps, Path) else list(sweeps)
-    out: dict[int, dict[str, float]] = {}
-    for scores in _jobs(sweeps, "val_metrics_2d.json"):
-        seed = int(OmegaConf.load(scores.parent / ".hydra" / "config.yaml").seed)
-        values = json.loads(scores.read_text())
-        if values and seed not in out:
-            out[seed] = {k.removeprefix("val/"): float(v) for k, v in values.items()}
-    return out
 
 
 def stage2d_table(scores: dict[int, dict[str, float]]) -> list[str]:
@@ -271,7 +223,7 @@ def diagnostic_sections(runs: dict) -> list[str]:
 
 
 def render(sweeps: Path | list[Path], out: Path) -> str:
-    sweeps = [sweeps] if isinstance(sweeps, Path) else list(sweeps)
+    sweeps = as_list(sweeps)
     runs = collect(sweeps)
     out.mkdir(parents=True, exist_ok=True)
     seeds = sorted({s for r in runs.values() for s in r})
@@ -318,13 +270,6 @@ def paper_sections(runs: dict) -> list[str]:
         *orderings(runs),
         "",
     ]
-
-
-def _shown(path: Path) -> str:
-    try:
-        return str(path.resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
 
 
 def latest_sweep(root: Path) -> Path:
