@@ -36,16 +36,19 @@ checkpoint:
 # Extra Lightning callbacks of both stages: name -> {_target_: ..., ...}.
 callbacks: {}
 
-# Training budget per stage (merged into the trainer config of that stage).
-# The 2D model learns from scratch; with generator version 3 and hard-pixel mining its val thing
-# mIoU was 44.6 % after 2 epochs and 78.1 % after 4 (seed 0, an 8-epoch run), so 4 epochs here;
-# the ablation sweep pins its own 8. The 2D stage is cached and paid once per seed.
+# Training budget per stage (merged into the trainer config of that stage): the CPU demo of
+# `make train`, sized to stay within 20 minutes on 2 cores (README, "make train"). The 2D model
+# learns from scratch; with generator version 3 and hard-pixel mining its val thing mIoU was
+# 44.6 % after 2 epochs and 78.1 % after 4 (seed 0, an 8-epoch run). The ablation sweep pins
+# its own, larger budget (ablations/conf/sweep/ablation.yaml).
 budget:
   stage2d:
-    max_epochs: 4
+    max_epochs: 2
     check_val_every_n_epoch: 2
   stage3d:
     max_epochs: 1
+    limit_train_batches: 40  # 320 of the 1000 training frames, one pass
+    limit_test_batches: 13  # the first 104 test frames, as in the ablation
     # The test split is scored after training; a validation PRQ pass would cost another ~1 min.
     check_val_every_n_epoch: 1000
 

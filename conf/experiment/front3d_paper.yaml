@@ -67,6 +67,8 @@ budget:
   stage3d:
     max_steps: 40000  # optimizer steps, each of the paper's effective batch of 8
     max_epochs: -1
+    limit_train_batches: null  # every training frame and every test frame (the CPU demo
+    limit_test_batches: null   # of conf/train.yaml scores a subset)
     # Effective batch 8 = batch_size x GPUs x accumulate_grad_batches. A 256^3 sample takes
     # about 12.6 GiB in bf16 (README, "Running at paper scale"), so 8 on one 80 GB GPU do not
     # fit: 4 x 1 GPU x 2. With trainer=ddp: 4 x 2 GPUs x 1, 2 x 4 x 1, 1 x 8 x 1 (official).
