@@ -41,8 +41,12 @@ format: install
 bench: install  ## speed/memory benchmarks (figures quoted in the README)
 	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done
 
+# Local pool of ABLATION_JOBS processes, cores / jobs threads each (ablations/pool.py);
+# ABLATION_JOBS=0 runs one Hydra multirun instead (e.g. ARGS="hydra/launcher=slurm").
+ABLATION_JOBS ?= 2
+
 ablations: install  ## the paper's ablation tables on the synthetic benchmark (2 CPU cores)
-	$(PY) -m ablations.run $(ARGS)
+	$(PY) -m ablations.run --jobs $(ABLATION_JOBS) $(ARGS)
 
 clean:
 	rm -rf outputs multirun .pytest_cache
