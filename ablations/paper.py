@@ -21,9 +21,13 @@ ROWS = {
     "bu_gtgeom": {"label": "BU, GT geometry", "lifted": "Semantics", "assignment": "category"},
     "buol_gtgeom": {"label": "BUOL, GT geometry", "lifted": "Semantics",
                     "assignment": "category"},
+    # The paper's x10 depth terms in the 2D loss (ablations/conf/sweep/depth.yaml; a probe).
+    "bu_depth10": {"label": "BU, x10 depth", "lifted": "Semantics", "assignment": "category"},
+    "buol_depth10": {"label": "BUOL, x10 depth", "lifted": "Semantics", "assignment": "category"},
 }
 PRIOR_ROWS = ("bu_gt2d", "bu_gt2d_noprior", "buol_gt2d", "buol_gt2d_noprior")
 GEOMETRY_ROWS = ("bu", "buol", "bu_gtgeom", "buol_gtgeom")
+DEPTH_ROWS = ("bu", "buol", "bu_depth10", "buol_depth10")
 VARIANT_ROWS = ("td_pd_random", "bu_3d", "bu", "buol")  # Table 4
 ASSIGNMENT_ROWS = ("td_pd_random", "td_pd_category", "bu")  # Table 5
 
@@ -92,10 +96,18 @@ GEOMETRY_ORDERINGS = (
     ("bu_gtgeom", "bu", "ground-truth geometry helps BU"),
     ("buol_gtgeom", "buol", "ground-truth geometry helps BUOL"),
 )
+# Paired comparisons of the depth lever (2D x10 depth terms vs the CPU default's 1).
+DEPTH_ORDERINGS = (
+    ("buol_depth10", "bu_depth10", "BUOL > BU with the x10 depth terms"),
+    ("bu_depth10", "bu", "the x10 depth terms help BU"),
+    ("buol_depth10", "buol", "the x10 depth terms help BUOL"),
+)
 # Sections of the report beside the paper's tables: (title, rows, comparisons); one is shown
 # when a run of one of its own rows (those not in the paper) is there.
 DIAGNOSTICS = (
     ("The semantic prior on ground-truth 2D (not in the paper)", PRIOR_ROWS, PRIOR_ORDERINGS),
     ("Trained 2D semantics on ground-truth geometry (not in the paper)", GEOMETRY_ROWS,
      GEOMETRY_ORDERINGS),
+    ("The paper's x10 depth terms in the 2D loss (a probe, not in the paper)", DEPTH_ROWS,
+     DEPTH_ORDERINGS),
 )

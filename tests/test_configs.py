@@ -96,3 +96,18 @@ def test_paper_experiment_keeps_the_effective_batch_of_8_with_the_memory_recipe(
     assert net.checkpointing == "none"
     ddp = _compose("experiment=front3d_paper", "data.root=/x", "trainer=ddp", "trainer.num_nodes=2")
     assert ddp.trainer.num_nodes == 2 and ddp.trainer.strategy == "ddp"
+
+
+@pytest.mark.parametrize("row", ["bu_depth10", "buol_depth10"])
+def test_depth_probe_rows_change_only_the_2d_depth_weights(row):
+    """The depth probe's rows are the ablation's bu / buol with the paper's x10 depth terms."""
+    search = f"hydra.searchpath=[file://{ABLATION_CONF}]"
+    base = _compose(search, "+sweep=ablation", f"+row={row.removesuffix('_depth10')}")
+    probe = _compose(search, "+sweep=depth", f"+row={row}")
+    loss, base_loss = probe.model.stage2d.loss, base.model.stage2d.loss
+    assert (loss.depth, loss.gradient, loss.normal) == (10.0, 10.0, 10.0)
+    assert (base_loss.depth, base_loss.gradient, base_loss.normal) == (1.0, 1.0, 1.0)
+    for key in ("semantic", "center", "offset", "occupancy", "semantic_top_k"):
+        assert loss[key] == base_loss[key]
+    assert probe.model.stage3d == base.model.stage3d
+    assert probe.budget == base.budget and probe.data == base.data
