@@ -47,7 +47,7 @@ budget:
     check_val_every_n_epoch: 2
   stage3d:
     max_epochs: 1
-    limit_train_batches: 40  # 320 of the 1000 training frames, one pass
+    limit_train_batches: 75  # 600 of the 1000 training frames, one pass, as in the ablation
     limit_test_batches: 13  # the first 104 test frames, as in the ablation
     # The test split is scored after training; a validation PRQ pass would cost another ~1 min.
     check_val_every_n_epoch: 1000
