@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     out = ROOT / "ablations" / "results" / ("" if name == "ablation" else name)
     render(sweep, out)
     (out / "RUN.md").write_text(
-        f"# How these results were produced\n\n- command: `{shown}` (via `make ablations`)\n"
+        f"# How these results were produced\n\n- command: `{shown}`\n"
         f"- commit: `{commit}`\n- wall time: {wall / 60:.1f} min on this machine, {how}\n"
         f"- sweep folder: `{sweep.relative_to(ROOT)}`\n"
     )
