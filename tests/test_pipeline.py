@@ -174,7 +174,9 @@ def test_oracle_2d_runs_the_3d_stage_on_ground_truth_2d(tmp_path, data_root):
 
 
 def test_ckpt_path_resumes_the_3d_stage(tmp_path, data_root):
+    # The 3D budget's own limits (conf/train.yaml) win over trainer.* for that stage.
     common = ["cache_2d=false", "trainer.limit_train_batches=1", "trainer.limit_val_batches=1",
+              "budget.stage3d.limit_train_batches=1", "budget.stage3d.limit_test_batches=1",
               "trainer.limit_test_batches=1", "budget.stage2d.max_epochs=1"]  # fmt: skip
     run(tiny_config(tmp_path / "one", data_root, *common, "budget.stage3d.max_epochs=1"))
     first = tmp_path / "one" / "run"
