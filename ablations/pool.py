@@ -1,7 +1,7 @@
 """Run an ablation sweep as a pool of local processes: N jobs at a time, cores / N threads each.
 
 On a small machine two one-thread jobs side by side finish more work than one two-thread job
-after another (PyTorch's CPU kernels scale poorly from 1 to 2 threads at these sizes), and the
+after another (1.17x on this project's 2-core machine, README "Cost"), and the
 2D model of each seed must exist before that seed's rows start. The pool therefore runs:
 
 - one ``stage=2d`` task per seed (it fills the 2D cache; the rows then reuse the model), and
@@ -10,8 +10,9 @@ after another (PyTorch's CPU kernels scale poorly from 1 to 2 threads at these s
 starting the first ready task in that order whenever a slot is free, so the 2D model of the
 next seed trains beside the rows of the first. Every task is ``train.py`` in its own folder of
 the sweep (``<k>_<row>_seed<S>``, the multirun's names), so ``ablations.report`` reads it
-unchanged. A task whose folder already holds its result is skipped (``--resume``); a folder
-holding a checkpoint resumes from it by itself (``buol.checkpointing``).
+unchanged. A task whose folder already holds its result is skipped, so ``run_pool`` over an
+existing sweep folder finishes it; a folder holding a checkpoint resumes from it by itself
+(``buol.checkpointing``).
 """
 
 from __future__ import annotations
@@ -55,10 +56,10 @@ def _start(task: Task, sweep: Path, env: dict[str, str], program: list[str]) -> 
     folder = sweep / task.name
     folder.mkdir(parents=True, exist_ok=True)
     command = [*program, *task.overrides, "hydra.mode=RUN", f"hydra.run.dir={folder}"]
-    log = open(folder / "process.log", "ab")  # noqa: SIM115 - closed when the process ends
     task.times["start"] = time.time()
-    return subprocess.Popen(command, cwd=Path(__file__).resolve().parents[1], env=env,
-                            stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
+    with open(folder / "process.log", "ab") as log:  # the child keeps its own descriptor
+        return subprocess.Popen(command, cwd=Path(__file__).resolve().parents[1], env=env,
+                                stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
 
 
 def run_pool(
