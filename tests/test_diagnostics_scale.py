@@ -20,6 +20,7 @@ from buol.diagnostics.scale_report import format_markdown, main
 from buol.diagnostics.scale_stats import (
     aggregate_ratios,
     ceiling_outputs,
+    miss_reasons,
     occupied_counts,
     surface_counts,
 )
@@ -65,6 +66,29 @@ def test_occupied_counts_and_errors():
         occupied_counts(mask, occupancy[0])
     with pytest.raises(ValueError, match="region 'r' must be bool"):
         surface_counts(mask.long(), mask, {"r": mask.float()}, things=(1,))
+
+
+def test_miss_reasons_match_a_naive_loop():
+    gen = torch.Generator().manual_seed(0)
+    target = torch.rand(4, 4, 4, generator=gen) < 0.5
+    voxel = torch.randperm(64, generator=gen)[:40]  # 24 voxels project into no pixel
+    pixel = torch.randint(0, 6, (40,), generator=gen)
+    plane = torch.randint(0, 10, (40,), generator=gen)
+    near, far = torch.randint(0, 5, (6,), generator=gen), torch.randint(4, 10, (6,), generator=gen)
+    for bound in (far, None):
+        expected = {"no_pixel": 0, "in_front": 0, "behind": 0}
+        where = {int(v): i for i, v in enumerate(voxel)}
+        for v in target.reshape(-1).nonzero().squeeze(1).tolist():
+            if v not in where:
+                expected["no_pixel"] += 1
+                continue
+            i = where[v]
+            if plane[i] <= near[pixel[i]]:
+                expected["in_front"] += 1
+            elif bound is not None and plane[i] >= bound[pixel[i]]:
+                expected["behind"] += 1
+        assert miss_reasons(target, voxel, pixel, plane, near, bound) == expected
+    assert expected["no_pixel"] > 0 and expected["in_front"] > 0
 
 
 def test_aggregate_ratios_mean_and_pooled():
@@ -187,6 +211,20 @@ def test_hidden_stuff_behind_the_visible_wall():
     assert counts["counts"]["lifted/buol"] == lifted
     assert shares["occupied_in_lifted/buol"]["pooled"] == pytest.approx(occupied / lifted)
     assert 0 < occupied < lifted
+
+
+def test_misses_explain_what_a_short_back_margin_loses():
+    """With a 1-plane back margin BUOL's lifting stops in front of the floor slab behind the wall:
+    every missed surface voxel is counted as behind the room bound, none elsewhere."""
+    grid = _grid()
+    wall = float(grid.projection.depth.unique()[3])
+    frame = _frame(grid, [(wall, WALL, 0, None), (wall + 3 * grid.voxel_size, FLOOR, 0, None)])
+    counts = _summary(_context(build_sample(frame, grid), grid, back_margin=1))[0]["counts"]
+    missed = counts["surface"] - counts["surface_in_lifted/buol"]
+    assert missed > 0 and counts["surface_miss_behind/buol"] == missed
+    assert counts["surface_miss_in_front/buol"] == counts["surface_miss_no_pixel/buol"] == 0
+    assert counts["thing_surface"] == counts["thing_surface_miss_behind/buol"] == 0
+    assert not any("miss" in key for key in counts if key.endswith("/bu"))  # surface mode
 
 
 def test_thing_in_front_of_the_wall():

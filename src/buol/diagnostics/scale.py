@@ -33,8 +33,10 @@ from torch.utils.data import default_collate
 
 from buol.classes import NUM_LOGITS
 from buol.diagnostics.scale_stats import (
+    MISS_REASONS,
     aggregate_ratios,
     ceiling_outputs,
+    miss_reasons,
     nanmean,
     occupied_counts,
     surface_counts,
@@ -162,6 +164,7 @@ def frame_statistics(ctx: Context, index: int) -> dict:
         if "occupancy" in lifted:
             counts[f"occupied_in_lifted/{v.name}"], _ = occupied_counts(
                 mask[0], lifted["occupancy"][0, 0])
+            counts |= _misses(ctx, v, sample, out2d, batch["intrinsic"][0])
         del lifted
         counts[f"lifted/{v.name}"], counts[f"region/{v.name}"] = int(mask.sum()), int(region.sum())
         counts |= surface_counts(sample["semantic3d"], sample["frustum_mask"],
@@ -173,6 +176,23 @@ def frame_statistics(ctx: Context, index: int) -> dict:
     return {"frame": sample["frame"], "counts": counts, "ceilings": ceilings}
 
 
+def _misses(ctx: Context, variant: Variant, sample: dict, out2d: dict, intrinsic) -> dict:
+    """Counts of the GT surface / thing surface outside an occupancy-mode lifted region, by
+    reason (``scale_stats.miss_reasons``)."""
+    h, w = sample["depth"].shape
+    proj = variant.lifting.grid(intrinsic, w, h).projection
+    near, far = variant.lifting.plane_limits(out2d["depth"].reshape(1, h, w),
+                                             out2d["semantic2d"].argmax(1))
+    surface = (sample["semantic3d"] > 0) & sample["frustum_mask"]
+    thing = surface & torch.isin(sample["semantic3d"], torch.tensor(list(ctx.things)))
+    counts = {}
+    for kind, target in (("surface", surface), ("thing_surface", thing)):
+        reasons = miss_reasons(target, proj.voxel, proj.pixel, proj.plane, near[0],
+                               None if far is None else far[0])
+        counts |= {f"{kind}_miss_{r}/{variant.name}": n for r, n in reasons.items()}
+    return counts
+
+
 def ratio_definitions(variants: Sequence[str]) -> dict[str, tuple[str, str]]:
     """Ratio name -> (numerator, denominator) count keys of ``frame_statistics``."""
     ratios = {}
@@ -182,6 +202,9 @@ def ratio_definitions(variants: Sequence[str]) -> dict[str, tuple[str, str]]:
             ratios[f"surface_in_{where}/{v}"] = (f"surface_in_{where}/{v}", "surface")
             ratios[f"thing_surface_in_{where}/{v}"] = (f"thing_surface_in_{where}/{v}",
                                                        "thing_surface")
+        for kind in ("surface", "thing_surface"):  # occupancy mode only: absent otherwise
+            for r in MISS_REASONS:
+                ratios[f"{kind}_miss_{r}/{v}"] = (f"{kind}_miss_{r}/{v}", kind)
     return ratios
 
 

@@ -19,6 +19,10 @@ LABELS = {
     "surface_in_region": "GT surface inside the output region",
     "thing_surface_in_region": "GT thing surface inside the output region",
 }
+MISSES = {"no_pixel": "projecting into no pixel", "in_front": "in front of plane(d) - front",
+          "behind": "behind the room bound + back"}
+LABELS |= {f"{kind}_miss_{reason}": f"GT {kind.replace('_', ' ')} outside the lifted region, {text}"
+           for kind in ("surface", "thing_surface") for reason, text in MISSES.items()}
 
 
 def _pct(value: float) -> str:

@@ -64,6 +64,43 @@ def occupied_counts(mask: Tensor, occupancy: Tensor) -> tuple[int, int]:
     return int((mask & (occupancy > 0.5)).sum()), int(mask.sum())
 
 
+MISS_REASONS = ("no_pixel", "in_front", "behind")
+
+
+def miss_reasons(
+    target: Tensor,
+    voxel: Tensor,
+    pixel: Tensor,
+    plane: Tensor,
+    near: Tensor,
+    far: Tensor | None,
+) -> dict[str, int]:
+    """Why voxels of ``target`` lie outside an occupancy-mode lifted region (one frame).
+
+    The lifting keeps a voxel of plane p that projects into pixel i iff near[i] < p < far[i]
+    (``Lifting.plane_limits``); a target voxel it does not keep either projects into no pixel of
+    the lifting resolution, or lies at or in front of ``near`` (in front of the visible surface:
+    the silhouettes of thin objects, whose pixels see the background), or at or behind ``far``
+    (behind the room bound). The three counts add up to the target voxels outside the region.
+
+    Args:
+        target: (G, G, G) bool voxels to explain, e.g. the GT thing surface.
+        voxel, pixel, plane: (N,) int64 flat voxel index, flat pixel index and plane of the
+            voxels with a projection (``VoxelProjection``).
+        near, far: (P,) int64 per-pixel plane limits of the frame; ``far`` None: no far bound.
+
+    Returns:
+        ``no_pixel``, ``in_front`` and ``behind`` int voxel counts.
+    """
+    flat = target.reshape(-1)
+    seen = flat[voxel]
+    p, lo = plane[seen], near[pixel[seen]]
+    front = p <= lo
+    back = ~front & (p >= far[pixel[seen]]) if far is not None else torch.zeros_like(front)
+    return {"no_pixel": int(flat.sum()) - int(seen.sum()), "in_front": int(front.sum()),
+            "behind": int(back.sum())}
+
+
 def ceiling_outputs(
     sample: Mapping[str, Tensor],
     region: Tensor,

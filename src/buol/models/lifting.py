@@ -202,13 +202,9 @@ class Lifting(nn.Module):
     def _select(self, flat_depth, intrinsic, h, w, semantic_index, room_mask) -> list[dict]:
         """Per frame: voxel, pixel, plane and depth of every lifted voxel, (S_f,) tensors."""
         b = flat_depth.shape[0]
-        bound = None
+        near = bound = None
         if self.mode == "occupancy":
-            plane_d = self._plane(flat_depth)
-            if self.far_bound == "room":
-                room = room_layout_depth(flat_depth.view(b, h, w).clamp(max=self._plane_depth),
-                                         semantic_index, layout_classes=self.layout_classes)
-                bound = self._plane(room.reshape(b, h * w)) + self.back_margin
+            near, bound = self.plane_limits(flat_depth.view(b, h, w), semantic_index)
         if room_mask is not None and room_mask.shape != (b, h, w):
             raise ValueError(f"room_mask has shape {tuple(room_mask.shape)}, expected "
                              f"({b}, {h}, {w})")
@@ -219,7 +215,7 @@ class Lifting(nn.Module):
             proj = self._projection(intrinsic[frames[0]], w, h, flat_depth.device)[1]
 
             if self.mode == "occupancy":
-                inside = proj.plane > _at(plane_d, frames, proj) - self.front_margin
+                inside = proj.plane > _at(near, frames, proj)
                 if bound is not None:
                     inside &= proj.plane < _at(bound, frames, proj)
             else:
@@ -233,6 +229,26 @@ class Lifting(nn.Module):
                 per_frame[f] = {"voxel": proj.voxel[chosen], "pixel": proj.pixel[chosen],
                                 "plane": proj.plane[chosen], "depth": proj.depth[chosen]}
         return per_frame
+
+    def plane_limits(self, depth: torch.Tensor, semantic_index: torch.Tensor | None
+                     ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Occupancy mode: a voxel of plane p seen by pixel i is lifted iff near[i] < p < far[i].
+
+        Args:
+            depth: (B, h, w) float32 predicted depth, metres.
+            semantic_index: (B, h, w) int64 predicted categories (read by ``far_bound="room"``).
+
+        Returns:
+            ``near`` = plane(d) - front_margin and ``far`` = plane(d_room) + back_margin, both
+            (B, h * w) int64; ``far`` is None with ``far_bound="frustum"``.
+        """
+        b, h, w = depth.shape
+        near = self._plane(depth.reshape(b, h * w)) - self.front_margin
+        if self.far_bound != "room":
+            return near, None
+        room = room_layout_depth(depth.clamp(max=self._plane_depth), semantic_index,
+                                 layout_classes=self.layout_classes)
+        return near, self._plane(room.reshape(b, h * w)) + self.back_margin
 
     def _band(self, depth: torch.Tensor, predicted: torch.Tensor) -> torch.Tensor:
         """(S,) bool: lifted voxels within the surface band of the predicted depth (metres)."""
