@@ -40,6 +40,7 @@ from buol.diagnostics.scale_stats import (
     nanmean,
     occupied_counts,
     surface_counts,
+    surface_masks,
 )
 from buol.metrics import _prq_compute
 from buol.models.grouping2d import panoptic2d
@@ -183,8 +184,7 @@ def _misses(ctx: Context, variant: Variant, sample: dict, out2d: dict, intrinsic
     proj = variant.lifting.grid(intrinsic, w, h).projection
     near, far = variant.lifting.plane_limits(out2d["depth"].reshape(1, h, w),
                                              out2d["semantic2d"].argmax(1))
-    surface = (sample["semantic3d"] > 0) & sample["frustum_mask"]
-    thing = surface & torch.isin(sample["semantic3d"], torch.tensor(list(ctx.things)))
+    surface, thing = surface_masks(sample["semantic3d"], sample["frustum_mask"], ctx.things)
     counts = {}
     for kind, target in (("surface", surface), ("thing_surface", thing)):
         reasons = miss_reasons(target, proj.voxel, proj.pixel, proj.plane, near[0],

@@ -21,6 +21,14 @@ import torch
 from torch import Tensor
 
 
+def surface_masks(semantic3d: Tensor, frustum: Tensor, things: Sequence[int]
+                  ) -> tuple[Tensor, Tensor]:
+    """(G, G, G) bool GT surface and GT thing surface (definitions above)."""
+    surface = (semantic3d > 0) & frustum
+    thing = surface & torch.isin(semantic3d, torch.tensor(list(things), dtype=semantic3d.dtype))
+    return surface, thing
+
+
 def surface_counts(
     semantic3d: Tensor,
     frustum: Tensor,
@@ -40,8 +48,7 @@ def surface_counts(
         ``surface``, ``thing_surface`` and, per region name r, ``surface_in_<r>`` and
         ``thing_surface_in_<r>`` (int voxel counts).
     """
-    surface = (semantic3d > 0) & frustum
-    thing = surface & torch.isin(semantic3d, torch.tensor(list(things), dtype=semantic3d.dtype))
+    surface, thing = surface_masks(semantic3d, frustum, things)
     counts = {"surface": int(surface.sum()), "thing_surface": int(thing.sum())}
     for name, region in regions.items():
         if region.shape != semantic3d.shape or region.dtype != torch.bool:
@@ -79,9 +86,9 @@ def miss_reasons(
 
     The lifting keeps a voxel of plane p that projects into pixel i iff near[i] < p < far[i]
     (``Lifting.plane_limits``); a target voxel it does not keep either projects into no pixel of
-    the lifting resolution, or lies at or in front of ``near`` (in front of the visible surface:
-    the silhouettes of thin objects, whose pixels see the background), or at or behind ``far``
-    (behind the room bound). The three counts add up to the target voxels outside the region.
+    the lifting resolution, or lies at or in front of ``near`` (more than the front margin in
+    front of the depth its pixel sees), or at or behind ``far`` (behind the room bound). The
+    three counts add up to the target voxels outside the region.
 
     Args:
         target: (G, G, G) bool voxels to explain, e.g. the GT thing surface.
