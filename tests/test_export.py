@@ -47,8 +47,9 @@ def grid_of(record: dict) -> FrustumGrid:
     """The frame's grid from the camera and grid fields of its JSON file."""
     cam = {k: record["camera"][k] for k in ("fx", "fy", "cx", "cy", "width", "height")}
     grid = record["grid"]
+    near, far = grid["depth_range_m"]
     return FrustumGrid(Intrinsics(**cam), grid_size=grid["grid_size"],
-                       voxel_size=grid["voxel_size_m"])  # fmt: skip
+                       voxel_size=grid["voxel_size_m"], depth_min=near, depth_max=far)
 
 
 @pytest.fixture(scope="module")

@@ -69,7 +69,7 @@ def test_composed_configs_convert_for_their_grid():
     # 0.18 -> 2 planes, 0.30 -> 3 planes, 0.12 -> 1 voxel (kernel 3), 0.06 -> 1 plane.
     assert counts["default"] == (2, 1, 2, 3, 3, 3, 2, 2, 1, 1, 1)
     # One override of a length in metres reaches every component that uses it.
-    wide = _compose("lengths.region_dilation=0.24")
+    wide = _compose("lengths.region_dilation=0.18")
     assert wide.model.stage3d.model.region_kernel == wide.model.stage3d.loss.mask_kernel == 5
 
 

@@ -30,7 +30,9 @@ from buol.data.synthetic.voxelize import distance_field
 from buol.geometry import FRONT3D_INTRINSICS, FrustumGrid
 
 W, H, G = 64, 48, 32
-TINY = dict(train=24, val=8, test=8, frames_per_scene=2, image_size=(W, H), grid_size=G)
+# The 7.68 m cube and 0.4-6 m frustum of 3D-Front (the default is 5.76 m, 0.4-4.5 m).
+TINY = dict(train=24, val=8, test=8, frames_per_scene=2, image_size=(W, H), grid_size=G,
+            voxel_size=7.68 / G, depth_max=6.0)
 FILES = ("rgb_{}.png", "depth_{}.exr", "segmap_{}.mapped.npz", "geometry_{}.npz",
          "segmentation_{}.mapped.npz", "weighting_{}.npz")
 

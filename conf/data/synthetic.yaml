@@ -1,5 +1,7 @@
 # The synthetic benchmark (default): generated under data_dir on first use, 3D-Front layout and
-# classes, small scale (160 x 120 images, 64^3 voxels of 12 cm, 50 planes of 12 cm).
+# classes, small scale (160 x 120 images, 64^3 voxels of 9 cm, 50 planes of 9 cm, 0.4-4.5 m).
+# 9 cm (was 12 cm with 0.4-6 m) makes the scale statistics and BUOL's headroom over BU behave
+# like the real frame at paper scale for the same cost (README, "The scale diagnostic").
 _target_: buol.data.datamodule.BuolDataModule
 _convert_: all
 root: ${paths.data_dir}/synthetic
@@ -9,11 +11,11 @@ num_workers: 1  # one loader process keeps up (~0.05 s per sample) and leaves a 
 image_size: [160, 120]  # (W, H)
 downsample: 2  # 2D outputs and lifting at 80 x 60
 grid_size: 64
-voxel_size: 0.12
+voxel_size: 0.09
 depth_min: 0.4
-depth_max: 6.0
+depth_max: 4.5
 num_planes: 50
-plane_depth: 6.0
+plane_depth: 4.5
 # Lengths in metres from conf/lengths, converted to this grid (buol.geometry.lengths).
 truncation: ${buol.truncation:${lengths.truncation},${data.voxel_size}}  # voxels
 targets:

@@ -99,6 +99,7 @@ def export_frame(
         "grid": {
             "grid_size": grid.grid_size,
             "voxel_size_m": grid.voxel_size,
+            "depth_range_m": [grid.depth_min, grid.depth_max],
             "centre_voxels": [float(c) for c in grid.centre],
             "voxel_to_camera": "X = (c0 - i) * s, Y = (c1 - j) * s, Z = (k - c2) * s",
         },  # fmt: skip

@@ -23,7 +23,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="processes (the output does not vary)")
     p.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), default=d.image_size)
     p.add_argument("--grid-size", type=int, default=d.grid_size, help="voxels per axis")
-    p.add_argument("--voxel-size", type=float, default=None, help="metres (default 7.68 / G)")
+    p.add_argument("--voxel-size", type=float, default=None, help="metres (default 5.76 / G)")
     p.add_argument("--frames-per-scene", type=int, default=d.frames_per_scene)
     p.add_argument("--no-ceiling", action="store_true", help="leave the ceiling out")
     p.add_argument("--wall-thickness", type=float, default=d.wall_thickness, help="metres")

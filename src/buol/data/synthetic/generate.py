@@ -37,6 +37,8 @@ from buol.data.synthetic.scene import WALL_THICKNESS, Scene, sample_scene
 # (version-1 data generated before them kept the same parameters and was silently reused).
 # 3: thin walls and floor (wall_thickness 0.02 m, was 0.3) and category colours (issue 9).
 VERSION = 3
+# The default cube edge, metres: 64 voxels of 9 cm holding the 0.4-4.5 m frustum (issue 9).
+CUBE_M = 5.76
 LOCK_TIMEOUT_S = 6 * 3600  # generating the default benchmark takes about a minute
 GENERATOR = "buol.synthetic"
 SPLITS = ("train", "val", "test")
@@ -53,7 +55,7 @@ class SyntheticParams:
         seed: global seed.
         image_size: (W, H) of the images.
         grid_size: G voxels per axis.
-        voxel_size: metres; None = 7.68 / G (the paper's 7.68 m cube).
+        voxel_size: metres; None = 5.76 / G (the default 5.76 m cube: 9 cm at G = 64).
         frames_per_scene: views per room.
         truncation: distance-field cap, voxels.
         depth_min, depth_max: frustum depth range, metres.
@@ -73,7 +75,7 @@ class SyntheticParams:
     frames_per_scene: int = 5
     truncation: float = 12.0
     depth_min: float = 0.4
-    depth_max: float = 6.0
+    depth_max: float = 4.5
     ceiling: bool = True
     wall_thickness: float = WALL_THICKNESS
     colours: str = "category"
@@ -81,7 +83,7 @@ class SyntheticParams:
     def __post_init__(self) -> None:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         if self.voxel_size is None:
-            object.__setattr__(self, "voxel_size", 7.68 / self.grid_size)
+            object.__setattr__(self, "voxel_size", CUBE_M / self.grid_size)
         problems = [f"{name}={n} must be >= 0" for name, n in self.splits.items() if n < 0]
         if sum(self.splits.values()) == 0:
             problems.append("train + val + test must be > 0 frames")
