@@ -1,7 +1,7 @@
 """Candidate CPU scales against the real 3D-Front frame at paper scale (issue 9).
 
 For each candidate (voxel size, grid, depth range, planes) a small synthetic test split is
-generated with the default generator (same seed, so every candidate with the default depth range
+generated with the default generator (same seed, so every candidate with the same depth range
 sees the same rooms and cameras) and ``buol.diagnostics.scale`` is run on it. The table gives
 statistics (a) and (b), the BUOL - BU reach-ceiling gap, and whether each is within +-25 %
 (relative) of the reference (the real frame's paper-scale values) and the gap at least half of
@@ -27,15 +27,25 @@ from buol.data.synthetic import ensure_synthetic
 from buol.diagnostics.scale import run
 
 # name -> data overrides; image size 160 x 120 and the generator's rooms stay the defaults.
+# Every candidate names its depth range and plane depth (the default changed to 0.4-4.5 m).
+_M6 = dict(depth_max=6.0, plane_depth=6.0)
 CANDIDATES = {
-    "g64_v12_p50": dict(grid_size=64, voxel_size=0.12, num_planes=50),  # the current default
-    "g64_v12_p100": dict(grid_size=64, voxel_size=0.12, num_planes=100),
-    "g96_v08_p38": dict(grid_size=96, voxel_size=0.08, num_planes=38),
-    "g96_v08_p75": dict(grid_size=96, voxel_size=0.08, num_planes=75),
-    "g128_v06_p50": dict(grid_size=128, voxel_size=0.06, num_planes=50),
-    "g128_v06_p100": dict(grid_size=128, voxel_size=0.06, num_planes=100),
-    "g80_v08_d5_p38": dict(grid_size=80, voxel_size=0.08, depth_max=5.0, num_planes=38),
-    "g96_v06_d48_p50": dict(grid_size=96, voxel_size=0.06, depth_max=4.8, num_planes=50),
+    "g64_v12_p50": dict(grid_size=64, voxel_size=0.12, num_planes=50, **_M6),  # the old default
+    "g64_v12_p100": dict(grid_size=64, voxel_size=0.12, num_planes=100, **_M6),
+    "g96_v08_p38": dict(grid_size=96, voxel_size=0.08, num_planes=38, **_M6),
+    "g96_v08_p75": dict(grid_size=96, voxel_size=0.08, num_planes=75, **_M6),
+    "g128_v06_p50": dict(grid_size=128, voxel_size=0.06, num_planes=50, **_M6),
+    "g128_v06_p100": dict(grid_size=128, voxel_size=0.06, num_planes=100, **_M6),
+    "g80_v08_d5_p38": dict(grid_size=80, voxel_size=0.08, depth_max=5.0, plane_depth=6.0,
+                           num_planes=38),
+    "g96_v06_d48_p50": dict(grid_size=96, voxel_size=0.06, depth_max=4.8, plane_depth=6.0,
+                            num_planes=50),
+    # The 64^3 grid with its frustum shrunk to the cube: 10 cm over 0.4-5 m, 9 cm over 0.4-4.5 m
+    # (the default since issue 9), planes of one voxel.
+    "g64_v10_d5_p50": dict(grid_size=64, voxel_size=0.10, depth_max=5.0, plane_depth=5.0,
+                           num_planes=50),
+    "g64_v09_d45_p50": dict(grid_size=64, voxel_size=0.09, depth_max=4.5, plane_depth=4.5,
+                            num_planes=50),
 }
 # (statistic, share key) of the +-25 % criterion: (a) and the four (b) shares.
 CRITERIA = (
@@ -49,7 +59,7 @@ CRITERIA = (
 
 def generate(root: Path, params: dict, frames: int, workers: int) -> None:
     """The candidate's test split, from the default generator (reused when it matches)."""
-    grid = {k: v for k, v in params.items() if k != "num_planes"}  # planes are not the data's
+    grid = {k: v for k, v in params.items() if k not in ("num_planes", "plane_depth")}
     ensure_synthetic(root, workers=workers, progress=False, train=0, val=0, test=frames,
                      image_size=(160, 120), **grid)
 
