@@ -2,14 +2,16 @@
 # What the trained 2D model's depth costs BU and BUOL (issue 9's diagnosis of BUOL < BU): the
 # ablation's rows bu and buol again, lifting the same cached 2D model's semantics and centers at
 # the ground-truth depth and multi-plane occupancy. Same 2D key, data, budget and seeds as the
-# ablation sweep, so each row pairs with that sweep's bu / buol of its seed.
-#   python -m ablations.run +sweep=geometry      (report in ablations/results/geometry)
+# ablation sweep (its 4-epoch 2D stage is pinned here too, so the cache hands both sweeps the
+# same 2D model), so each row pairs with that sweep's bu / buol of its seed. The 12 cm results
+# of this sweep (8-epoch 2D) are in ablations/results/voxel12/geometry.
+#   python -m ablations.run --jobs 2 +sweep=geometry      (report in ablations/results/geometry)
 defaults:
   - override /logger: default
 sweep_name: geometry
 budget:
   stage2d:
-    max_epochs: 8
+    max_epochs: 4
     check_val_every_n_epoch: 2
   stage3d:
     max_epochs: 1

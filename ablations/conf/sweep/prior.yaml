@@ -2,12 +2,15 @@
 # The semantic prior's A/B (issue 9): BU and BUOL on ground-truth 2D (model.stage3d.oracle2d:
 # the lifting reads the GT depth, semantics, instances and multi-plane occupancy), with and
 # without the prior, at the ablation sweep's 3D budget. The 2D model is only built, not used;
-# it comes from the same per-seed cache as the ablation.
+# it comes from the same per-seed cache as the ablation (hence the ablation's 2D budget here).
 #   python -m ablations.run +sweep=prior      (report in ablations/results/prior)
 defaults:
   - override /logger: default
 sweep_name: prior
 budget:
+  stage2d:
+    max_epochs: 4
+    check_val_every_n_epoch: 2
   stage3d:
     max_epochs: 1
     limit_train_batches: 75
