@@ -47,17 +47,20 @@ checkpoint:
   every_n_epochs: 1
 
 # Training budget per stage (merged into the trainer config of that stage): the CPU demo of
-# `make train`, sized to stay within 20 minutes on 2 cores (docs/benchmarks.md, "make train"). The 2D model
-# learns from scratch; with generator version 3 and hard-pixel mining its val thing mIoU was
-# 44.6 % after 2 epochs and 78.1 % after 4 (seed 0, an 8-epoch run). The ablation sweep pins
-# its own, larger budget (ablations/conf/sweep/ablation.yaml).
+# `make train`, sized to stay within 20 minutes on 2 cores, install and data included
+# (docs/benchmarks.md, "make train"). The same budget as the ablation sweep
+# (ablations/conf/sweep/ablation.yaml), so `make train`'s 2D model is the sweep's seed-0 model
+# (one cache entry) and its result is the sweep's seed-0 BUOL row. The 2D model learns from
+# scratch: 2 epochs left every thing class far below 60 % IoU (val thing mIoU 11-14 %, seeds 0-1),
+# 4 gave 76 % (docs/speed2d.md). The 3D stage (sparse backend) passes twice over the 1000
+# training frames: 250 steps, 3.3x the 75 of before.
 budget:
   stage2d:
-    max_epochs: 2
-    check_val_every_n_epoch: 2
+    max_epochs: 4
+    check_val_every_n_epoch: 1  # val thing mIoU and depth error per epoch (val/* in the logs)
   stage3d:
-    max_epochs: 1
-    limit_train_batches: 75  # 600 of the 1000 training frames, one pass, as in the ablation
+    max_epochs: 2
+    limit_train_batches: null
     limit_test_batches: 13  # the first 104 test frames, as in the ablation
     # The test split is scored after training; a validation PRQ pass would cost another ~1 min.
     check_val_every_n_epoch: 1000

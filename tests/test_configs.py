@@ -66,9 +66,11 @@ def test_ablation_sweep_config_covers_both_tables():
     assert cfg.model.stage3d.lifting.assignment == "category"
     params = cfg.hydra.sweeper.params
     assert params.seed == "0,1,2"
-    # the 2D budget is the sweep's own, so a change of the default does not move it
+    # the budget is the sweep's own, so a change of the default does not move it
     assert OmegaConf.to_container(cfg.budget.stage2d) == {"max_epochs": 4,
-                                                           "check_val_every_n_epoch": 2}
+                                                           "check_val_every_n_epoch": 1}
+    assert cfg.budget.stage3d.max_epochs == 2 and cfg.budget.stage3d.limit_train_batches is None
+    assert cfg.model.stage3d.model.backend == "sparse"
     assert set(params["+row"].split(",")) == {
         "td_pd_random",
         "td_pd_category",
@@ -104,9 +106,12 @@ def test_paper_experiment_keeps_the_effective_batch_of_8_with_the_memory_recipe(
 def test_depth_probe_rows_change_only_the_2d_depth_weights(row):
     """The depth probe's rows are the ablation's bu / buol with the paper's x10 depth terms."""
     search = f"hydra.searchpath=[file://{ABLATION_CONF}]"
-    # the probe ran beside the ablation of its time, whose 2D stage had 8 epochs (now 4)
+    # the probe ran beside the ablation of its time: 2D 8 epochs validated every 2, 3D 75 steps
+    # on the dense backend
     base = _compose(search, "+sweep=ablation", f"+row={row.removesuffix('_depth10')}",
-                    "budget.stage2d.max_epochs=8")
+                    "budget.stage2d.max_epochs=8", "budget.stage2d.check_val_every_n_epoch=2",
+                    "budget.stage3d.max_epochs=1", "budget.stage3d.limit_train_batches=75",
+                    "model.stage3d.model.backend=dense")
     probe = _compose(search, "+sweep=depth", f"+row={row}")
     loss, base_loss = probe.model.stage2d.loss, base.model.stage2d.loss
     assert (loss.depth, loss.gradient, loss.normal) == (10.0, 10.0, 10.0)

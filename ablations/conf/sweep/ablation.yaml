@@ -2,10 +2,10 @@
 # Both ablation tables of the paper in one multirun: the four variants (Table 4) plus TD-PD with
 # category-sorted channels (Table 5), three seeds each. Every row sees the same data, budget and
 # seeds; the 2D stage is trained once per seed (cache) and shared by every row of that seed.
-# Budget: the 2D stage for 4 epochs over 1000 frames (set here, so it does not follow changes of
-# the default budget; 8 until the sweep had to fit 2 hours on 2 cores, docs/results.md), then per
-# row 600 training frames of the 3D stage (75 batches of 8, one pass) and the first 104 test
-# frames (13 batches).
+# Budget: the 2D stage for 4 epochs over 1000 frames, validated after each (set here, so it does
+# not follow changes of the default budget; it equals `make train`'s, so both share the seed-0 2D
+# model), then per row 2 passes of the 3D stage (sparse backend) over the 1000 training frames
+# (250 batches of 8; 75 before the sparse backend) and the first 104 test frames (13 batches).
 #   python -m ablations.run --jobs 2     (= make ablations)
 defaults:
   - override /logger: default
@@ -13,10 +13,10 @@ sweep_name: ablation
 budget:
   stage2d:
     max_epochs: 4
-    check_val_every_n_epoch: 2
+    check_val_every_n_epoch: 1
   stage3d:
-    max_epochs: 1
-    limit_train_batches: 75
+    max_epochs: 2
+    limit_train_batches: null
     limit_test_batches: 13
     check_val_every_n_epoch: 1000  # no validation pass: the test split is what is reported
 hydra:

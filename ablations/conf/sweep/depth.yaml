@@ -8,6 +8,11 @@
 defaults:
   - override /logger: default
 sweep_name: depth
+# Its committed results were measured on the dense 3D backend (the default then).
+model:
+  stage3d:
+    model:
+      backend: dense
 budget:
   stage2d:
     max_epochs: 8

@@ -12,10 +12,10 @@ sweep_name: geometry
 budget:
   stage2d:
     max_epochs: 4
-    check_val_every_n_epoch: 2
+    check_val_every_n_epoch: 1
   stage3d:
-    max_epochs: 1
-    limit_train_batches: 75
+    max_epochs: 2
+    limit_train_batches: null
     limit_test_batches: 13
     check_val_every_n_epoch: 1000
 hydra:

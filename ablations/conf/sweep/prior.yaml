@@ -7,6 +7,11 @@
 defaults:
   - override /logger: default
 sweep_name: prior
+# Its committed results were measured on the dense 3D backend (the default then).
+model:
+  stage3d:
+    model:
+      backend: dense
 budget:
   stage2d:
     max_epochs: 4

@@ -22,8 +22,9 @@ model:
   region_kernel: ${buol.kernel:${lengths.region_dilation},${data.voxel_size}}
   # dense: every voxel of the grid; sparse: the official sparse network (activations and norm
   # statistics only on the site sets), by gather-GEMM; masked: sparse semantics computed densely
-  # (its exact reference, slow). One state dict loads into any of them.
-  backend: dense
+  # (its exact reference, slow). One state dict loads into any of them. Sparse is 4-6x faster
+  # per CPU step and scored higher in the one-seed dense/sparse A/B (docs/sparse3d.md).
+  backend: sparse
   padding_kernel: ${buol.kernel:${lengths.sparse_padding},${data.voxel_size}}
   prune_kernels:
     - ${buol.kernel:${lengths.decoder_prune.0},${data.voxel_size}}
