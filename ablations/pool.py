@@ -1,8 +1,9 @@
 """Run an ablation sweep as a pool of local processes: N jobs at a time, cores / N threads each.
 
 On a small machine two one-thread jobs side by side finish more work than one two-thread job
-after another (1.17x on this project's 2-core machine, docs/results.md, "Cost of make ablations"), and the
-2D model of each seed must exist before that seed's rows start. The pool therefore runs:
+after another (1.17x on this project's 2-core machine, docs/results.md, "Cost of make
+ablations"), and the 2D model of each seed must exist before that seed's rows start. The pool
+therefore runs:
 
 - one ``stage=2d`` task per seed (it fills the 2D cache; the rows then reuse the model), and
 - one task per (seed, row), each waiting for its seed's 2D task,

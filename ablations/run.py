@@ -3,7 +3,8 @@
     python -m ablations.run [--jobs N] [+sweep=prior] [hydra overrides ...]
 
 Runs ``train.py -m --config-dir ablations/conf +sweep=<name>`` (default ``ablation``) into
-``outputs/<name>/<time>`` (with ``--jobs N``: the same jobs as a local pool of N processes,
+``outputs/<name>/<time>``, under ``BUOL_ROOT`` when it is set as every run's outputs (with
+``--jobs N``: the same jobs as a local pool of N processes,
 ``ablations.pool``; ``make ablations`` uses 2), then ``ablations.report`` into
 ``ablations/results`` (another sweep: ``ablations/results/<name>``) and writes ``RUN.md`` there
 with the command, the commit it ran at and the wall time.
@@ -43,6 +44,11 @@ def _commit() -> str:
     return sha + (" (with uncommitted changes)" if dirty else "")
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository when inside it, else absolute."""
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def _pool(name: str, overrides: list[str], sweep: Path, jobs: int) -> tuple[list[str], str]:
     """Run the sweep ``name`` as a local pool; returns the failed tasks and how it was run."""
     params = OmegaConf.load(ROOT / "ablations" / "conf" / "sweep" / f"{name}.yaml")
@@ -69,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     chosen = [o.split("=", 1)[1] for o in overrides if o.startswith("+sweep=")]
     name = chosen[-1] if chosen else "ablation"
     stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
-    sweep = ROOT / "outputs" / name / stamp
+    # paths.log_dir of conf/paths/default.yaml: outputs/ under BUOL_ROOT when it is set
+    sweep = Path(os.environ.get("BUOL_ROOT") or ROOT).resolve() / "outputs" / name / stamp
     command = [
         sys.executable,
         "train.py",
@@ -98,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "RUN.md").write_text(
         f"# How these results were produced\n\n- command: `{shown}`\n"
         f"- commit: `{commit}`\n- wall time: {wall / 60:.1f} min on this machine, {how}\n"
-        f"- sweep folder: `{sweep.relative_to(ROOT)}`\n"
+        f"- sweep folder: `{_shown(sweep)}`\n"
     )
     print(f"ablation sweep done in {wall / 60:.1f} min; report in {out}")
     return 0

@@ -133,3 +133,28 @@ def test_2d_scores_are_reported_per_seed(tmp_path):
     lines = stage2d_table(scores)
     assert lines[0] == "| 2D val | seed 0 | seed 1 |"
     assert "| chair | 61.2 | 48.0 |" in lines and "| bed | – | – |" in lines
+
+
+def test_make_ablations_writes_its_sweep_under_buol_root(tmp_path, monkeypatch):
+    """Like every run's outputs, the sweep folder follows BUOL_ROOT (it used to stay in the
+    repository); RUN.md names it."""
+    import ablations.run as run
+
+    seen = {}
+
+    def fake_pool(name, overrides, sweep, jobs):
+        seen["sweep"] = sweep
+        return [], "a fake pool"
+
+    def fake_render(sweep, out):
+        out.mkdir(parents=True)
+
+    monkeypatch.setattr(run, "ROOT", tmp_path / "repo")
+    monkeypatch.setattr(run, "_pool", fake_pool)
+    monkeypatch.setattr(run, "render", fake_render)
+    monkeypatch.setenv("BUOL_ROOT", str(tmp_path / "root"))
+    assert run.main(["--jobs", "1"]) == 0
+    assert seen["sweep"].parent == (tmp_path / "root" / "outputs" / "ablation").resolve()
+    assert seen["sweep"].is_dir()
+    notes = (tmp_path / "repo" / "ablations" / "results" / "RUN.md").read_text()
+    assert f"sweep folder: `{seen['sweep']}`" in notes
