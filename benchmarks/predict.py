@@ -1,7 +1,7 @@
 """Seconds per image of predict.py (read, fit, model, export) beside the model forward alone.
 
 Usage: ``python benchmarks/predict.py [--scale default paper] [--threads 2] [--repeats 3]
-[--ckpt PATH] [--export gt|prediction] [--backend dense|sparse]``.
+[--ckpt PATH] [--export gt|prediction] [--backend dense|sparse] [--lift-gt]``.
 
 Per scale, one frame: the first synthetic test frame (default scale, ``data/synthetic``) or the
 real 3D-Front sample of ``../shared/reference-data`` (paper scale, ``experiment=front3d_paper``).
@@ -14,8 +14,11 @@ The two timings alternate in one process, so their ratio is measured side by sid
 
 Without ``--ckpt`` the weights are random and reconstruct nothing useful, so by default the
 exported volumes are the frame's ground truth (``--export gt``): a stand-in for a good
-prediction, whose meshes cost what a real scene's cost. The machine may be shared: quote the
-ratios, and the absolute times as upper bounds.
+prediction, whose meshes cost what a real scene's cost. Random weights also lift almost
+nothing, so the sparse 3D network has no sites to work on: ``--lift-gt`` lifts the frame's
+ground-truth depth, multi-plane occupancy and semantics instead (``model.stage3d.oracle2d``; the
+2D model still runs, for the centers and offsets), so the 3D stage costs what it costs on a real
+scene. The machine may be shared: quote the ratios, and the absolute times as upper bounds.
 """
 
 from __future__ import annotations
@@ -35,7 +38,12 @@ ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT.parent / "shared" / "reference-data"
 
 
-def build(scale: str, tmp: Path, ckpt: str | None, backend: str | None = None):
+# What --lift-gt takes from the ground truth: everything the lifting reads, not the centers.
+LIFT_GT = "[depth,occupancy2d,semantic2d]"
+
+
+def build(scale: str, tmp: Path, ckpt: str | None, backend: str | None = None,
+          lift_gt: bool = False):  # fmt: skip
     """(config, Stage3D in eval mode, dataset) of one scale."""
     import hydra
 
@@ -45,6 +53,8 @@ def build(scale: str, tmp: Path, ckpt: str | None, backend: str | None = None):
     overrides = [f"paths.root_dir={ROOT}", f"out={tmp}/out", "input=unused", "paths.output_dir=x"]
     if backend:
         overrides.append(f"model.stage3d.model.backend={backend}")
+    if lift_gt:
+        overrides.append(f"model.stage3d.oracle2d={LIFT_GT}")
     if scale == "paper":
         root = tmp / "front3d"
         root.mkdir()
@@ -67,14 +77,19 @@ def build(scale: str, tmp: Path, ckpt: str | None, backend: str | None = None):
 
 
 def measure(scale: str, args, tmp: Path) -> dict[str, float]:
+    from torch.utils.data import default_collate
+
     from buol.data.dataset import frame_grid
     from buol.data.readers import frame_paths
     from buol.export import export_frame
     from buol.predict.images import fit_to_model, load_image, parse_intrinsics
     from buol.predict.model import autocast, infer
 
-    cfg, module, dataset = build(scale, tmp, args.ckpt, args.backend)
+    cfg, module, dataset = build(scale, tmp, args.ckpt, args.backend, args.lift_gt)
     sample = dataset[0]
+    # The ground-truth targets the lifting reads with --lift-gt (None: the 2D model's outputs).
+    batch = default_collate([{k: v for k, v in sample.items() if k != "frame"}])
+    batch = batch if args.lift_gt else None
     photo = frame_paths(dataset.root, dataset.frames[0], dataset.dataset)["rgb"]
     size = tuple(cfg.data.image_size)
     lift = (size[0] // cfg.data.downsample, size[1] // cfg.data.downsample)
@@ -82,7 +97,7 @@ def measure(scale: str, args, tmp: Path) -> dict[str, float]:
 
     def forward(image, intrinsic):
         with autocast(cfg.trainer.precision, device):
-            return infer(module, image, intrinsic)
+            return infer(module, image, intrinsic, batch)
 
     def per_image() -> None:
         rgb = load_image(photo)
@@ -118,6 +133,12 @@ def measure(scale: str, args, tmp: Path) -> dict[str, float]:
     result = {k: statistics.median(v) for k, v in times.items()}
     result["ratio"] = result["per_image"] / result["forward"]
     result["grid"] = cfg.data.grid_size
+    with torch.no_grad(), autocast(cfg.trainer.precision, device):
+        out2d = module.outputs2d(image, batch)
+        lifted = module.lifting(depth=out2d["depth"], intrinsic=intrinsic,
+                                semantic2d=out2d["semantic2d"],
+                                occupancy2d=out2d.get("occupancy2d"))  # fmt: skip
+    result["lifted"] = int(lifted["mask"].sum())
     return result
 
 
@@ -131,21 +152,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--export", default="gt", choices=("gt", "prediction"))
     parser.add_argument("--backend", default=None, choices=("dense", "sparse"),
                         help="3D network backend (default: the config's)")
+    parser.add_argument("--lift-gt", action="store_true",
+                        help="lift the frame's ground-truth depth, occupancy and semantics")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     print(f"threads {args.threads}, repeats {args.repeats} (median), export {args.export}, "
-          f"weights {args.ckpt or 'random'}, backend {args.backend or 'config'}")  # fmt: skip
-    print("| scale | grid | forward alone (s) | predict.py per image incl. export (s) | ratio |")
-    print("|---|---|---|---|---|")
+          f"weights {args.ckpt or 'random'}, backend {args.backend or 'config'}, "
+          f"lifted {'ground truth' if args.lift_gt else 'the 2D outputs'}")  # fmt: skip
+    print("| scale | grid | lifted voxels | forward alone (s) | predict.py per image incl. export "
+          "(s) | ratio |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
     for scale in args.scale:
         if scale == "paper" and not (REFERENCE / "front3d-sample").is_dir():
-            print(f"| paper | skipped: no {REFERENCE} | | | |")
+            print(f"| paper | skipped: no {REFERENCE} | | | | |")
             continue
         with tempfile.TemporaryDirectory() as tmp:
             r = measure(scale, args if scale == "default" else _no_ckpt(args), Path(tmp))
-        print(f"| {scale} | {r['grid']}^3 | {r['forward']:.2f} | {r['per_image']:.2f} | "
-              f"{r['ratio']:.2f} |", flush=True)  # fmt: skip
+        print(f"| {scale} | {r['grid']}^3 | {r['lifted']} | {r['forward']:.2f} | "
+              f"{r['per_image']:.2f} | {r['ratio']:.2f} |", flush=True)  # fmt: skip
     return 0
 
 
