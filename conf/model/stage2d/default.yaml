@@ -2,6 +2,11 @@
 # multi-plane occupancy), trained once per seed and reused from the cache.
 _target_: buol.lit.Stage2D
 dataset: ${data.dataset}
+# Re-estimate the BatchNorm statistics on this many training batches after the last step
+# (buol.models.bn_recalibration; 0 = off, as the official training). Measured on the ablation's
+# 4-epoch models: val depth error 0.62 -> 0.53 m where the running statistics lagged most
+# (docs/speed2d.md); off by default until the ablation is re-run with it.
+bn_recalibration_batches: 0
 model:
   _target_: buol.models.model2d.Model2D
   backbone: resnet18

@@ -20,8 +20,18 @@ from buol.lit.common import (
     plain,
     total_loss,
 )
+from buol.models.bn_recalibration import recalibrate_batchnorm
 
 STAGE_KEY = "buol_stage"
+
+
+def _final_step(trainer) -> bool:
+    """Whether the batch that just ended is the fit's last (max_steps or the last epoch's)."""
+    if trainer.max_steps is not None and trainer.max_steps > 0:
+        if trainer.global_step >= trainer.max_steps:
+            return True
+    last_epoch = trainer.max_epochs is not None and trainer.current_epoch + 1 >= trainer.max_epochs
+    return bool(trainer.is_last_batch and last_epoch)
 
 
 def _frame(values: dict, b: int) -> dict:
@@ -42,6 +52,10 @@ class Stage2D(L.LightningModule):
             checkpoint alone.
         dataset: class table of the per-category IoUs (``val/iou/<name>``, ``val/miou`` over
             the table's categories, ``val/miou_th`` over its things).
+        bn_recalibration_batches: after the last training step (before its validation),
+            re-estimate every BatchNorm's statistics on this many training batches with the
+            final weights (``buol.models.bn_recalibration``); the same fixed frames on every
+            rank. 0 = off (the official training).
     """
 
     def __init__(
@@ -52,8 +66,14 @@ class Stage2D(L.LightningModule):
         scheduler: Callable[..., Any] | None = None,
         model_config: dict | None = None,
         dataset: str = "front3d",
+        bn_recalibration_batches: int = 0,
     ) -> None:
         super().__init__()
+        if bn_recalibration_batches < 0:
+            raise ValueError(
+                f"bn_recalibration_batches must be >= 0, got {bn_recalibration_batches}"
+            )
+        self.bn_recalibration_batches = int(bn_recalibration_batches)
         self.save_hyperparameters({"model_config": plain(model_config), "dataset": dataset})
         self.model, self.loss = model, loss
         self.optimizer_factory, self.scheduler_factory = optimizer, scheduler
@@ -71,6 +91,25 @@ class Stage2D(L.LightningModule):
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         return log_training_loss(self, self.model_step(batch)[0], batch["image"].shape[0])
+
+    def on_train_batch_end(self, outputs: Any, batch: dict, batch_idx: int) -> None:
+        if self.bn_recalibration_batches and _final_step(self.trainer):
+            with self.trainer.precision_plugin.forward_context():
+                count = recalibrate_batchnorm(self.model, self._recalibration_images(batch))
+            self.print(f"BatchNorm statistics re-estimated on {count} training batches")
+
+    def _recalibration_images(self, batch: dict):
+        """(B, 3, H, W) image batches of fixed training frames (a permutation seeded by 0,
+        so every rank and every run of a config use the same), B = the training batch size."""
+        dataset = getattr(self.trainer.train_dataloader, "dataset", None)
+        if dataset is None:
+            raise RuntimeError("bn_recalibration_batches: the training loader has no dataset")
+        size = batch["image"].shape[0]
+        order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(0))
+        for start in range(0, min(len(dataset), size * self.bn_recalibration_batches), size):
+            frames = [dataset[int(i)]["image"] for i in order[start : start + size]]
+            if len(frames) > 1:  # a batch of one has no batch statistics
+                yield torch.stack(frames).to(self.device)
 
     def _eval_step(self, batch: dict, prefix: str, loss_metric: MeanMetric) -> None:
         outputs = self.model(batch["image"])
