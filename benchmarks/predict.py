@@ -88,8 +88,9 @@ def measure(scale: str, args, tmp: Path) -> dict[str, float]:
     cfg, module, dataset = build(scale, tmp, args.ckpt, args.backend, args.lift_gt)
     sample = dataset[0]
     # The ground-truth targets the lifting reads with --lift-gt (None: the 2D model's outputs).
-    batch = default_collate([{k: v for k, v in sample.items() if k != "frame"}])
-    batch = batch if args.lift_gt else None
+    batch = None
+    if args.lift_gt:
+        batch = default_collate([{k: v for k, v in sample.items() if k != "frame"}])
     photo = frame_paths(dataset.root, dataset.frames[0], dataset.dataset)["rgb"]
     size = tuple(cfg.data.image_size)
     lift = (size[0] // cfg.data.downsample, size[1] // cfg.data.downsample)

@@ -101,10 +101,12 @@ class Stage2D(L.LightningModule):
     def _recalibration_images(self, batch: dict):
         """(B, 3, H, W) image batches of fixed training frames (a permutation seeded by 0,
         so every rank and every run of a config use the same), B = the training batch size."""
-        dataset = getattr(self.trainer.train_dataloader, "dataset", None)
+        loader = self.trainer.train_dataloader
+        dataset = getattr(loader, "dataset", None)
         if dataset is None:
             raise RuntimeError("bn_recalibration_batches: the training loader has no dataset")
-        size = batch["image"].shape[0]
+        # the loader's batch size: the epoch's last batch may be smaller
+        size = getattr(loader, "batch_size", None) or batch["image"].shape[0]
         order = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(0))
         for start in range(0, min(len(dataset), size * self.bn_recalibration_batches), size):
             frames = [dataset[int(i)]["image"] for i in order[start : start + size]]

@@ -11,6 +11,7 @@ in eval mode, and nothing draws from the RNG.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable
 
 import torch
@@ -42,26 +43,22 @@ def recalibrate_batchnorm(model: nn.Module, inputs: Iterable[Tensor]) -> int:
     The mode of every module and every layer's momentum are restored.
     """
     layers = batchnorm_layers(model)
-    if not layers:
+    batches = iter(inputs)
+    first = next(batches, None)
+    if not layers or first is None:  # nothing to re-estimate from: keep the training statistics
         return 0
-    saved = [(m.momentum, m.running_mean.clone(), m.running_var.clone(),
-              m.num_batches_tracked.clone()) for m in layers]  # fmt: skip
     modes = {m: m.training for m in model.modules()}
-    count = 0
+    momenta = [m.momentum for m in layers]
     model.eval()
     for m in layers:
         m.reset_running_stats()
-        m.momentum = None
-        m.train()
-    for x in inputs:
+        m.momentum, m.training = None, True
+    count = 0
+    for x in itertools.chain([first], batches):
         model(x)
         count += 1
-    for m, (momentum, mean, var, tracked) in zip(layers, saved):
+    for m, momentum in zip(layers, momenta):
         m.momentum = momentum
-        if count == 0:  # nothing seen: keep the statistics of training
-            m.running_mean.copy_(mean)
-            m.running_var.copy_(var)
-            m.num_batches_tracked.copy_(tracked)
     for m, training in modes.items():
         m.training = training
     return count
