@@ -1,0 +1,75 @@
+"""The depth-error breakdown: sums against a naive loop, a per-frame scale known by
+construction, and the command line on a tiny trained 2D model."""
+
+from __future__ import annotations
+
+import json
+
+import torch
+from test_pipeline import TINY, data_root, tiny_config  # noqa: F401 - data_root: a fixture
+
+from buol.classes import NUM_LOGITS
+from buol.diagnostics.depth2d import BINS, DepthBreakdown, main
+from buol.pipeline import run
+
+
+def _batch(seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    gt = 6.5 * torch.rand(3, 5, 4, generator=gen)
+    gt[torch.rand(3, 5, 4, generator=gen) < 0.2] = 0.0  # no depth
+    pred = gt + torch.randn(3, 5, 4, generator=gen)
+    return pred.clamp_min(0.1), gt, torch.randint(0, NUM_LOGITS, (3, 5, 4), generator=gen)
+
+
+def test_sums_match_a_naive_loop():
+    acc = DepthBreakdown()
+    batches = [_batch(0), _batch(1)]
+    for batch in batches:
+        acc.update(*batch)
+    category = torch.zeros(3, NUM_LOGITS, dtype=torch.float64)
+    depth_bin = torch.zeros(3, BINS, dtype=torch.float64)
+    for pred, gt, semantic in batches:
+        for idx in torch.cartesian_prod(*(torch.arange(n) for n in gt.shape)).tolist():
+            d, g, c = float(pred[tuple(idx)]), float(gt[tuple(idx)]), int(semantic[tuple(idx)])
+            if g <= 0:
+                continue
+            for table, i in ((category, c), (depth_bin, min(int(g), BINS - 1))):
+                table[:, i] += torch.tensor([abs(d - g), d - g, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(acc.category, category)
+    torch.testing.assert_close(acc.depth_bin, depth_bin)
+    assert depth_bin[2, BINS - 1] > 0 and len(acc.frame_errors) == 6
+    summary = acc.summary()
+    assert abs(sum(r["error_share_pct"] for r in summary["categories"]) - 100) < 1e-6
+    assert abs(sum(r["pixels_pct"] for r in summary["depth_bins"]) - 100) < 1e-6
+
+
+def test_one_wrong_scale_per_frame_is_recovered():
+    _, gt, semantic = _batch(2)
+    scale = torch.tensor([1.25, 0.8, 1.0]).view(3, 1, 1)
+    acc = DepthBreakdown()
+    acc.update(gt * scale, gt, semantic)
+    summary = acc.summary()
+    assert summary["abs_m"] > 0.1
+    assert summary["median_scaled_abs_m"] < 1e-6  # the whole error is the frames' scales
+    torch.testing.assert_close(torch.tensor(acc.frame_ratios), 1 / scale.flatten())
+    assert all(r["signed_m"] != 0 for r in summary["depth_bins"])
+
+
+def test_no_valid_pixel_is_skipped():
+    acc = DepthBreakdown()
+    acc.update(torch.ones(2, 3, 3), torch.zeros(2, 3, 3), torch.zeros(2, 3, 3, dtype=torch.long))
+    assert acc.category.sum() == 0 and not acc.frame_errors
+
+
+def test_command_line_on_a_tiny_model(tmp_path, data_root, capsys):  # noqa: F811
+    run(tiny_config(tmp_path, data_root, "stage=2d", "cache_2d=false",
+                    "trainer.limit_train_batches=1", "trainer.limit_val_batches=1",
+                    "budget.stage2d.max_epochs=1"))  # fmt: skip
+    out = tmp_path / "depth.json"
+    overrides = [o for o in TINY if o.startswith("data.")]
+    result = main([str(tmp_path / "run" / "model2d.ckpt"), *overrides, f"data.root={data_root}",
+                   f"data.synthetic.default_root={data_root}", "--output", str(out)])  # fmt: skip
+    assert json.loads(out.read_text()) == json.loads(json.dumps(result))
+    assert result["model"]["frames"] == 2  # the tiny val split
+    assert "| mean over pixels |" in capsys.readouterr().out
+    assert result["mean_depth_map"]["abs_m"] > 0
