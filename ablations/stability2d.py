@@ -6,11 +6,11 @@
 The first form trains the ablation sweep's 2D stage (``+sweep=ablation``, so the same data,
 budget and loss as every row of ``make ablations``) once per (seed, precision), without the
 2D cache so that every run logs its own epochs, as a local pool (``ablations.pool``) into
-``outputs/stability2d/<time>/2d_seed<S>_<precision>``; extra arguments are Hydra overrides for
-every run. Both forms then print the table (Markdown) of every folder holding a 2D run's
-``csv_2d/version_0/metrics.csv``, with per precision the lowest thing mIoU and the spread
-between seeds, against the targets (every seed at least ``--target`` %, a spread of at most
-``--spread`` points).
+``outputs/stability2d/<time>/2d_seed<S>_<precision>`` (under ``BUOL_ROOT`` when it is set);
+extra arguments are Hydra overrides for every run. Both forms then print the table (Markdown)
+of every folder holding a 2D run's ``csv_2d/version_0/metrics.csv``, with per precision the
+lowest thing mIoU and the spread between seeds, against the targets (every seed at least
+``--target`` %, a spread of at most ``--spread`` points).
 """
 
 from __future__ import annotations
@@ -121,7 +121,9 @@ def train(seeds: list[str], precisions: list[str], jobs: int, overrides: list[st
     """Train one 2D stage per (seed, precision) as a local pool; returns the sweep folder."""
     from ablations.pool import Task, run_pool
 
-    sweep = ROOT / "outputs" / "stability2d" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    # paths.log_dir of conf/paths/default.yaml: outputs/ under BUOL_ROOT when it is set
+    base = Path(os.environ.get("BUOL_ROOT") or ROOT).resolve() / "outputs" / "stability2d"
+    sweep = base / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
     sweep.mkdir(parents=True)
     common = ["+sweep=ablation", "+row=buol", "stage=2d", "cache_2d=false", *overrides]
     tasks = [Task(f"2d_seed{s}_{p}", [*common, f"seed={s}", f"trainer.precision={p}"],

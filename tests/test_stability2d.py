@@ -77,10 +77,11 @@ def test_train_runs_the_ablation_2d_stage_per_seed_and_precision(tmp_path, monke
         seen.update(tasks=tasks, jobs=jobs)
         return []
 
-    monkeypatch.setattr(stability2d, "ROOT", tmp_path)
+    monkeypatch.setattr(stability2d, "ROOT", tmp_path / "repo")
     monkeypatch.setattr("ablations.pool.run_pool", fake_pool)
+    monkeypatch.setenv("BUOL_ROOT", str(tmp_path / "root"))  # where every run writes
     sweep = stability2d.train(["0", "1"], ["32-true", "bf16-mixed"], 2, ["data.batch_size=4"])
-    assert sweep.parent == tmp_path / "outputs" / "stability2d" and sweep.is_dir()
+    assert sweep.parent == tmp_path / "root" / "outputs" / "stability2d" and sweep.is_dir()
     names = [t.name for t in seen["tasks"]]
     assert names == ["2d_seed0_32-true", "2d_seed1_32-true", "2d_seed0_bf16-mixed",
                      "2d_seed1_bf16-mixed"]  # fmt: skip
@@ -88,3 +89,5 @@ def test_train_runs_the_ablation_2d_stage_per_seed_and_precision(tmp_path, monke
     assert {"+sweep=ablation", "stage=2d", "cache_2d=false", "data.batch_size=4", "seed=0",
             "trainer.precision=32-true"} <= set(first)  # fmt: skip
     assert all(t.done_file == "model2d.ckpt" for t in seen["tasks"]) and seen["jobs"] == 2
+    monkeypatch.delenv("BUOL_ROOT")  # without it: the repository's outputs/
+    assert stability2d.train(["0"], ["32-true"], 1, []).parent.parent.parent == tmp_path / "repo"
