@@ -21,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from buol.lit.stage3d import GROUPINGS
 from buol.models.lifting import MODE_ASSIGNMENTS
-from buol.models.model3d import FUSION_KEYS
+from buol.models.stem3d import FUSION_KEYS
 
 # The project's own config folder (an editable install; absent from a wheel).
 CONF = Path(__file__).resolve().parents[3] / "conf"

@@ -30,6 +30,7 @@ from torch import nn
 from buol.classes import CEILING, FLOOR, WALL
 from buol.geometry import FrustumGrid, Intrinsics, VoxelProjection
 from buol.models.instance_channels import assign_instance_channels
+from buol.models.lifting_checks import check_depth, check_intrinsic, check_map
 from buol.models.room_layout import room_layout_depth
 
 LiftingMode = Literal["occupancy", "surface", "instance"]
@@ -175,9 +176,9 @@ class Lifting(nn.Module):
             modes), where the 3D model's semantic prior may read the lifted semantics;
             ``frustum`` (B, G, G, G) bool, the voxels that see a pixel.
         """
-        depth = _check_depth(depth)
+        depth = check_depth(depth)
         b, h, w = depth.shape
-        intrinsic = _check_intrinsic(intrinsic, b)
+        intrinsic = check_intrinsic(intrinsic, b)
         maps = self._pixel_maps(b, h, w, semantic2d, occupancy2d, instance2d, instance_class,
                                 generator)
         flat_depth = depth.detach().reshape(b, h * w).float()
@@ -200,11 +201,11 @@ class Lifting(nn.Module):
         """Per-pixel sources, flattened to (B, ..., h * w)."""
         maps: dict[str, torch.Tensor] = {}
         if self.lift_semantics:
-            _check_map("semantic2d", semantic2d, b, h, w)
+            check_map("semantic2d", semantic2d, b, h, w)
             maps["semantic"] = semantic2d.softmax(1).reshape(b, -1, h * w)
             maps["semantic_index"] = semantic2d.detach().argmax(1)
         if self.mode == "occupancy":
-            _check_map("occupancy2d", occupancy2d, b, h, w, self.grid_kwargs["num_planes"])
+            check_map("occupancy2d", occupancy2d, b, h, w, self.grid_kwargs["num_planes"])
             maps["occupancy"] = occupancy2d.sigmoid().reshape(b, -1)
         if self.mode == "instance":
             if instance2d is None or instance2d.shape != (b, h, w):
@@ -326,33 +327,3 @@ class Lifting(nn.Module):
 def _at(per_pixel: torch.Tensor, frames: list[int], proj: VoxelProjection) -> torch.Tensor:
     """(B, h * w) per-pixel values -> (len(frames), N) values at the projected voxels."""
     return per_pixel[frames].index_select(1, proj.pixel)
-
-
-def _check_depth(depth: torch.Tensor) -> torch.Tensor:
-    if depth.dim() == 4 and depth.shape[1] == 1:
-        depth = depth[:, 0]
-    if depth.dim() != 3 or not depth.is_floating_point():
-        raise ValueError(f"depth must be a float (B, 1, h, w) or (B, h, w) tensor, got "
-                         f"{tuple(depth.shape)} {depth.dtype}")
-    if not torch.isfinite(depth).all():
-        raise ValueError("depth contains NaN or inf")
-    return depth
-
-
-def _check_intrinsic(intrinsic: torch.Tensor, batch: int) -> torch.Tensor:
-    if intrinsic.shape == (3, 3):
-        intrinsic = intrinsic.expand(batch, 3, 3)
-    if intrinsic.shape != (batch, 3, 3):
-        raise ValueError(f"intrinsic must be (3, 3) or ({batch}, 3, 3), got "
-                         f"{tuple(intrinsic.shape)}")
-    return intrinsic.detach().cpu().double()
-
-
-def _check_map(name: str, value: torch.Tensor | None, b: int, h: int, w: int,
-               channels: int | None = None) -> None:
-    if value is None:
-        raise ValueError(f"{name} is required by this lifting mode")
-    if value.dim() != 4 or value.shape[0] != b or value.shape[2:] != (h, w) or (
-            channels is not None and value.shape[1] != channels):
-        expected = f"({b}, {channels if channels is not None else 'C'}, {h}, {w})"
-        raise ValueError(f"{name} has shape {tuple(value.shape)}, expected {expected}")

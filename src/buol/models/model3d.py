@@ -16,21 +16,14 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from buol.classes import NUM_LOGITS
-from buol.models.blocks3d import BasicBlock3d, ConvNormReLU, Decoder3d, Heads3d, Norm, ResNet3d
-from buol.models.fields import Field, cat, field_of, mul
+from buol.models.blocks3d import Decoder3d, Heads3d, Norm, ResNet3d
+from buol.models.fields import field_of
 from buol.models.ops3d import dilate, upsample
 from buol.models.prior3d import log_prior
 from buol.models.sites3d import Sites, build_sites
+from buol.models.stem3d import FUSION_KEYS, Fusion, Stem3d
 
-Fusion = Literal["hadamard", "concat", "instance"]
 Backend = Literal["dense", "masked", "sparse"]
-
-# Lifting keys each stem reads (besides `mask`, which bounds the outputs).
-FUSION_KEYS: dict[str, tuple[str, ...]] = {
-    "hadamard": ("semantic", "occupancy", "depth_code"),
-    "concat": ("semantic", "depth_code"),
-    "instance": ("instance", "depth_code"),
-}
 
 # Widths of the official code (buol-official-code.md §8; sparse there, dense here). Too slow for
 # the CPU run; the benchmark reports its parameter count.
@@ -45,46 +38,6 @@ PAPER_SCALE: dict[str, Any] = {
     "norm": "instance",
     "stem_block": "residual",
 }
-
-
-class Stem3d(nn.Module):
-    """Stride-2 branches fused into ``channels`` features at half the grid.
-
-    Args:
-        fusion: ``"hadamard"``, ``"concat"`` or ``"instance"`` (module docstring).
-        main_channels: channels of the main input (13 semantic or K + 1 instance channels).
-        channels: output width (even); each branch has ``channels // 2``.
-        norm: normalisation.
-        block: ``"conv"``, one Conv-norm-ReLU per branch (the paper's "Conv"), or
-            ``"residual"``, one stride-2 ``BasicBlock3d`` per branch (the official code's stem,
-            16 + 16 channels with instance norm at ``stem_channels=32``).
-    """
-
-    def __init__(self, *, fusion: Fusion, main_channels: int, channels: int, norm: Norm,
-                 block: Literal["conv", "residual"] = "conv") -> None:
-        super().__init__()
-        if fusion not in FUSION_KEYS:
-            raise ValueError(f"unknown fusion {fusion!r}; expected one of {sorted(FUSION_KEYS)}")
-        if channels % 2:
-            raise ValueError(f"stem_channels must be even (two branches), got {channels}")
-        if block not in ("conv", "residual"):
-            raise ValueError(f"stem_block must be 'conv' or 'residual', got {block!r}")
-        half = channels // 2
-        self.fusion = fusion
-        layer = ConvNormReLU if block == "conv" else BasicBlock3d
-        self.main = layer(main_channels, half, stride=2, norm=norm)
-        self.depth = layer(2, half, stride=2, norm=norm)
-        self.occupancy = None
-        if fusion == "hadamard":
-            self.occupancy = layer(1, half, stride=2, norm=norm)
-
-    def forward(self, lifted: dict[str, Tensor | Field]) -> Tensor | Field:
-        """lifted: the dict of docs/design.md (validated by ``Model3D``), volumes or stride-1
-        fields; returns (B, channels) at stride 2."""
-        main = self.main(lifted["instance" if self.fusion == "instance" else "semantic"])
-        if self.occupancy is not None:
-            main = mul(main, self.occupancy(lifted["occupancy"]))
-        return cat([main, self.depth(lifted["depth_code"])])
 
 
 class Model3D(nn.Module):
