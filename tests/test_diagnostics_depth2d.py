@@ -52,6 +52,7 @@ def test_one_wrong_scale_per_frame_is_recovered():
     assert summary["abs_m"] > 0.1
     assert summary["median_scaled_abs_m"] < 1e-6  # the whole error is the frames' scales
     torch.testing.assert_close(torch.tensor(acc.frame_ratios), 1 / scale.flatten())
+    assert summary["ratio_p05_p95"][0] < 1 < summary["ratio_p05_p95"][1]
     assert all(r["signed_m"] != 0 for r in summary["depth_bins"])
 
 

@@ -38,8 +38,9 @@ BINS = 6  # 1 m depth bins, the last one open: [5, inf)
 class DepthBreakdown:
     """Summed depth errors over valid pixels (``gt > 0``), per category and per depth bin.
 
-    ``category`` and ``depth_bin`` rows: absolute error, signed error (pred - gt), pixel count; per-frame lists:
-    mean absolute error, the median ratio gt / pred and the error after that scaling.
+    ``category`` and ``depth_bin`` rows: absolute error, signed error (pred - gt), pixel count;
+    per-frame lists: mean absolute error, the median ratio gt / pred and the error after that
+    scaling.
     """
 
     category: torch.Tensor = field(
@@ -101,6 +102,7 @@ class DepthBreakdown:
             "median_scaled_abs_m": sum(self.frame_scaled_errors) / len(self.frame_scaled_errors),
             "ratio_median": ratios.median().item(),
             "ratio_iqr": (ratios.quantile(0.75) - ratios.quantile(0.25)).item(),
+            "ratio_p05_p95": (ratios.quantile(0.05).item(), ratios.quantile(0.95).item()),
             "categories": rows(self.category, names),
             "depth_bins": rows(self.depth_bin, bins),
         }
@@ -131,7 +133,8 @@ def format_markdown(model: dict, baseline: dict) -> str:
               "median_scaled_abs_m": "each frame scaled by its median gt / pred"}  # fmt: skip
     for key, label in labels.items():
         lines.append(f"| {label} | {model[key]:.3f} | {baseline[key]:.3f} |")
-    ratio = [f"{r['ratio_median']:.3f} (IQR {r['ratio_iqr']:.3f})" for r in (model, baseline)]
+    ratio = [f"{r['ratio_median']:.3f} (IQR {r['ratio_iqr']:.3f}; 5-95 %: "
+             f"{r['ratio_p05_p95'][0]:.2f}-{r['ratio_p05_p95'][1]:.2f})" for r in (model, baseline)]
     lines.append(f"| median gt / pred | {ratio[0]} | {ratio[1]} |")
     for key, title in (("categories", "category"), ("depth_bins", "ground-truth depth")):
         lines += ["", f"| {title} | pixels % | abs error (m) | signed (m) | share of the error % |",
