@@ -96,6 +96,16 @@ def test_two_simultaneous_runs_get_two_folders_and_train_the_2d_stage_once(tmp_p
         assert len(list((run_dir / "csv_2d").rglob("metrics.csv"))) <= 1
 
 
+def test_the_2d_cache_key_names_the_data_root_however_it_is_spelled(tmp_path, monkeypatch):
+    """A sweep run with BUOL_ROOT=/abs/root and one run from /abs/root without it read the same
+    dataset (data.root /abs/root/data/x against ./data/x): one 2D model, not two."""
+    monkeypatch.chdir(tmp_path)
+    relative = stage2d_cache.stage2d_key(tiny_config(tmp_path, Path("data") / "x"))
+    absolute = stage2d_cache.stage2d_key(tiny_config(tmp_path, tmp_path / "data" / "x"))
+    other = stage2d_cache.stage2d_key(tiny_config(tmp_path, tmp_path / "elsewhere" / "x"))
+    assert relative == absolute != other
+
+
 def test_a_corrupt_cached_2d_model_is_retrained(tmp_path, tiny_root):
     args = [f"paths.cache_dir={tmp_path}/cache", "stage=2d", *ONE_BATCH]
     from buol.pipeline import run

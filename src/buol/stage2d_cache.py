@@ -47,6 +47,8 @@ def _container(node) -> dict:
 def stage2d_key(cfg: DictConfig) -> str:
     """Hash of everything that determines the 2D checkpoint: 2D config, data, seed, budget."""
     data = {k: v for k, v in _container(cfg.data).items() if k not in _DATA_IGNORED}
+    if data.get("root") is not None:  # "./data/x" and its absolute spelling are one dataset
+        data["root"] = str(Path(data["root"]).resolve())
     if isinstance(data.get("synthetic"), dict):  # generator processes do not change the data
         from buol.data.synthetic.generate import VERSION
 
