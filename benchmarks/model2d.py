@@ -1,8 +1,11 @@
-"""Training-step time of the 2D model + losses at the CPU default, NHWC against NCHW.
+"""Training-step time of the 2D model + losses at the CPU default: NHWC against NCHW, or
+32-true against bf16-mixed autocast.
 
-Usage: ``OMP_WAIT_POLICY=PASSIVE python benchmarks/model2d.py [--batch 8] [--steps 4] [--fp32]``.
-Both layouts are timed in one process, alternating step by step, so machine noise hits both
-alike; the ratio is the figure to quote (``Model2D(channels_last=...)``, default True).
+Usage: ``OMP_WAIT_POLICY=PASSIVE python benchmarks/model2d.py [--batch 8] [--steps 4] [--fp32]
+[--compare layout|precision]``. Both arms are timed in one process, alternating step by step,
+so machine noise hits both alike; the ratio is the figure to quote (``Model2D(channels_last=...)``,
+default True; ``--compare precision``: NHWC in float32 and under bfloat16 autocast, what
+``trainer.precision`` picks between, ``buol.precision``).
 """
 
 from __future__ import annotations
@@ -38,21 +41,23 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--steps", type=int, default=4)
-    parser.add_argument("--fp32", action="store_true", help="no bf16 autocast")
+    parser.add_argument("--fp32", action="store_true", help="no bf16 autocast (layout arms)")
+    parser.add_argument("--compare", choices=("layout", "precision"), default="layout")
     args = parser.parse_args()
     torch.set_flush_denormal(True)  # as buol.pipeline.run does
     torch.manual_seed(0)
-    models = {
-        "NHWC": Model2D(num_planes=50, channels_last=True),
-        "NCHW": Model2D(num_planes=50, channels_last=False),
-    }
+    if args.compare == "layout":
+        arms = {"NHWC": (True, not args.fp32), "NCHW": (False, not args.fp32)}
+    else:
+        arms = {"32-true": (True, False), "bf16-mixed": (True, True)}
+    models = {k: Model2D(num_planes=50, channels_last=nhwc) for k, (nhwc, _) in arms.items()}
     batch = batch_of(args.batch, (160, 120), 50)
     loss_fn = Loss2D()
     optimizers = {k: torch.optim.Adam(m.parameters(), lr=1e-4) for k, m in models.items()}
 
     def step(name: str) -> float:
         start = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=not args.fp32):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=arms[name][1]):
             loss = sum(loss_fn(models[name](batch["image"]), batch).values())
         loss.backward()
         optimizers[name].step()
@@ -66,12 +71,12 @@ def main() -> None:
             if i:  # step 0 warms up the allocator and the oneDNN kernels
                 times[name].append(seconds)
     med = {name: statistics.median(t) for name, t in times.items()}
-    print(
-        f"batch {args.batch}, 160 x 120, bf16 {not args.fp32}, threads {torch.get_num_threads()}"
-    )
+    print(f"batch {args.batch}, 160 x 120, threads {torch.get_num_threads()}, arms (channels_last, "
+          f"bf16 autocast): {arms}")  # fmt: skip
     for name, seconds in med.items():
         print(f"{name}: {seconds:.3f} s per training step (median of {args.steps})")
-    print(f"NCHW / NHWC: {med['NCHW'] / med['NHWC']:.2f}x")
+    slow, fast = list(med)[::-1]
+    print(f"{slow} / {fast}: {med[slow] / med[fast]:.2f}x")
 
 
 if __name__ == "__main__":
