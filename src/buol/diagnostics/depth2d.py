@@ -170,18 +170,13 @@ def run(
         cfg = compose("train", overrides=list(overrides))
     datamodule = hydra.utils.instantiate(cfg.data)
     datamodule.volumes = False
-    datamodule.setup("test" if split == "test" else "fit")
+    datamodule.setup("fit")  # the training frames make the baseline whatever the split
+    if split == "test":
+        datamodule.setup("test")
     if split not in datamodule.datasets:
         raise ValueError(f"--split {split!r}: the data module has {sorted(datamodule.datasets)}")
-    mean_map = mean_depth_map(
-        _loader(
-            datamodule.datasets["train"]
-            if "train" in datamodule.datasets
-            else datamodule.datasets[split],
-            baseline_frames,
-            batch_size,
-        )
-    )
+    train = _loader(datamodule.datasets["train"], baseline_frames, batch_size)
+    mean_map = mean_depth_map(train)
     ours, baseline = DepthBreakdown(), DepthBreakdown()
     with torch.no_grad():
         for batch in _loader(datamodule.datasets[split], limit, batch_size):
