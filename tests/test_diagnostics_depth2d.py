@@ -4,12 +4,13 @@ construction, and the command line on a tiny trained 2D model."""
 from __future__ import annotations
 
 import json
+import math
 
 import torch
 from test_pipeline import TINY, data_root, tiny_config  # noqa: F401 - data_root: a fixture
 
 from buol.classes import NUM_LOGITS
-from buol.diagnostics.depth2d import BINS, DepthBreakdown, main
+from buol.diagnostics.depth2d import BINS, DepthBreakdown, _log_fit, camera_height, main
 from buol.pipeline import run
 
 
@@ -56,6 +57,26 @@ def test_one_wrong_scale_per_frame_is_recovered():
     assert all(r["signed_m"] != 0 for r in summary["depth_bins"])
 
 
+def test_camera_height_of_a_floor_plane():
+    """Depth of the plane y = 1.37 m below the camera (camera y down), pitched by 0 degrees."""
+    h, w, height = 30, 40, 1.37
+    k = torch.tensor([[35.0, 0.0, 20.0], [0.0, 35.0, 15.0], [0.0, 0.0, 1.0]])
+    rows = torch.arange(h, dtype=torch.float64).view(h, 1).expand(h, w)
+    below = rows + 0.5 - 15.0  # > 0: the ray goes down
+    depth = torch.where(below > 0.5, height * 35.0 / below.clamp_min(0.5), 0.0).float()
+    floor = depth > 0
+    assert abs(camera_height(depth, floor, k) - height) < 1e-4
+    assert math.isnan(camera_height(depth, torch.zeros_like(floor), k))  # no floor seen
+
+
+def test_log_fit_finds_a_power_law_and_skips_missing_frames():
+    x = [1.0, 1.5, 2.0, 3.0, float("nan")]
+    ratios = [(v / 2.0) ** 0.6 if v == v else 5.0 for v in x]
+    fit = _log_fit(x, ratios)
+    assert fit["frames"] == 4 and abs(fit["slope"] - 0.6) < 1e-9 and abs(fit["corr"] - 1) < 1e-9
+    assert fit["log_ratio_std_after"] < 1e-9 < fit["log_ratio_std"]
+
+
 def test_no_valid_pixel_is_skipped():
     acc = DepthBreakdown()
     acc.update(torch.ones(2, 3, 3), torch.zeros(2, 3, 3), torch.zeros(2, 3, 3, dtype=torch.long))
@@ -74,3 +95,4 @@ def test_command_line_on_a_tiny_model(tmp_path, data_root, capsys):  # noqa: F81
     assert result["model"]["frames"] == 2  # the tiny val split
     assert "| mean over pixels |" in capsys.readouterr().out
     assert result["mean_depth_map"]["abs_m"] > 0
+    assert result["model"]["scale_vs_camera_height"]["frames"] <= 2

@@ -26,7 +26,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from torch.utils.data import DataLoader, Subset
 
-from buol.classes import NUM_LOGITS, class_table
+from buol.classes import FLOOR, NUM_LOGITS, class_table
 from buol.data.io import atomic_path
 from buol.diagnostics.scale import CONF
 from buol.lit.frozen2d import load_model2d
@@ -39,8 +39,9 @@ class DepthBreakdown:
     """Summed depth errors over valid pixels (``gt > 0``), per category and per depth bin.
 
     ``category`` and ``depth_bin`` rows: absolute error, signed error (pred - gt), pixel count;
-    per-frame lists: mean absolute error, the median ratio gt / pred and the error after that
-    scaling.
+    per-frame lists: mean absolute error, the median ratio gt / pred, the error after that
+    scaling, the mean ground-truth depth and the camera height above the ground-truth floor
+    (``camera_height``; NaN without intrinsics or with too little floor).
     """
 
     category: torch.Tensor = field(
@@ -53,10 +54,13 @@ class DepthBreakdown:
     frame_errors: list[float] = field(default_factory=list)
     frame_ratios: list[float] = field(default_factory=list)
     frame_scaled_errors: list[float] = field(default_factory=list)
+    frame_depths: list[float] = field(default_factory=list)
+    frame_heights: list[float] = field(default_factory=list)
 
-    def update(self, pred: torch.Tensor, gt: torch.Tensor, semantic: torch.Tensor) -> None:
+    def update(self, pred: torch.Tensor, gt: torch.Tensor, semantic: torch.Tensor,
+               intrinsic: torch.Tensor | None = None) -> None:
         """Add a batch: ``pred``, ``gt`` (B, h, w) float metres (gt 0 = no depth), ``semantic``
-        (B, h, w) int64 categories 0..12."""
+        (B, h, w) int64 categories 0..12, ``intrinsic`` (B, 3, 3) at the (h, w) size."""
         valid = gt > 0
         if not valid.any():
             return
@@ -71,13 +75,17 @@ class DepthBreakdown:
             table[1] += torch.bincount(index, err, minlength=size)
             table[2] += torch.bincount(index, minlength=size).double()
         self.batch_means.append(float(err.abs().mean()))
-        for p, g, v in zip(pred, gt, valid):
+        for b, (p, g, v) in enumerate(zip(pred, gt, valid)):
             if not v.any():
                 continue
             ratio = float((g[v] / p[v].clamp_min(1e-3)).median())
             self.frame_errors.append(float((p[v] - g[v]).abs().mean()))
             self.frame_ratios.append(ratio)
             self.frame_scaled_errors.append(float((p[v] * ratio - g[v]).abs().mean()))
+            self.frame_depths.append(float(g[v].double().mean()))
+            floor = v & (semantic[b] == FLOOR)
+            height = float("nan") if intrinsic is None else camera_height(g, floor, intrinsic[b])
+            self.frame_heights.append(height)
 
     def summary(self, dataset: str = "front3d") -> dict:
         """Plain numbers (metres, shares in %) for printing and JSON."""
@@ -103,9 +111,49 @@ class DepthBreakdown:
             "ratio_median": ratios.median().item(),
             "ratio_iqr": (ratios.quantile(0.75) - ratios.quantile(0.25)).item(),
             "ratio_p05_p95": (ratios.quantile(0.05).item(), ratios.quantile(0.95).item()),
+            "scale_vs_frame_depth": _log_fit(self.frame_depths, self.frame_ratios),
+            "scale_vs_camera_height": _log_fit(self.frame_heights, self.frame_ratios),
             "categories": rows(self.category, names),
             "depth_bins": rows(self.depth_bin, bins),
         }
+
+
+def camera_height(depth: torch.Tensor, floor: torch.Tensor, intrinsic: torch.Tensor,
+                  min_pixels: int = 50) -> float:
+    """Distance (m) from the camera to the plane fitted (least squares) to the floor pixels.
+
+    Args:
+        depth: (h, w) z-depth, metres; floor: (h, w) bool; intrinsic: (3, 3) at (h, w), pixel
+            (u, v) seen through (u + 0.5, v + 0.5) as in ``FrustumGrid``.
+
+    Returns:
+        The height, or NaN with fewer than ``min_pixels`` floor pixels.
+    """
+    if int(floor.sum()) < min_pixels:
+        return float("nan")
+    k = intrinsic.double()
+    v, u = torch.nonzero(floor, as_tuple=True)
+    z = depth[floor].double()
+    x, y = (u + 0.5 - k[0, 2]) * z / k[0, 0], (v + 0.5 - k[1, 2]) * z / k[1, 1]
+    points = torch.stack([x, y, z], 1)
+    centre = points.mean(0)
+    normal = torch.linalg.svd(points - centre, full_matrices=False)[2][-1]
+    return float((normal @ centre).abs())
+
+
+def _log_fit(x: list[float], ratios: list[float]) -> dict:
+    """Least-squares line of log(ratio) on log(x) over the frames with a finite x: slope, the
+    correlation, and the spread (std) of log(ratio) before and after removing the line."""
+    xs, ys = torch.tensor(x, dtype=torch.float64), torch.tensor(ratios, dtype=torch.float64)
+    keep = torch.isfinite(xs) & (xs > 0)
+    lx, ly = xs[keep].log(), ys[keep].log()
+    if lx.numel() < 3 or lx.std() == 0:
+        return {"frames": int(keep.sum()), "slope": float("nan"), "corr": float("nan")}
+    slope = float(((lx - lx.mean()) * (ly - ly.mean())).sum() / ((lx - lx.mean()) ** 2).sum())
+    residual = ly - ly.mean() - slope * (lx - lx.mean())
+    return {"frames": int(keep.sum()), "slope": slope,
+            "corr": float(torch.corrcoef(torch.stack([lx, ly]))[0, 1]),
+            "log_ratio_std": float(ly.std()), "log_ratio_std_after": float(residual.std())}
 
 
 def mean_depth_map(loader: DataLoader) -> torch.Tensor:
@@ -136,6 +184,12 @@ def format_markdown(model: dict, baseline: dict) -> str:
     ratio = [f"{r['ratio_median']:.3f} (IQR {r['ratio_iqr']:.3f}; 5-95 %: "
              f"{r['ratio_p05_p95'][0]:.2f}-{r['ratio_p05_p95'][1]:.2f})" for r in (model, baseline)]
     lines.append(f"| median gt / pred | {ratio[0]} | {ratio[1]} |")
+    for key, label in (("scale_vs_frame_depth", "frame's mean gt depth"),
+                       ("scale_vs_camera_height", "camera height")):  # fmt: skip
+        fit = [r[key] for r in (model, baseline)]
+        cells = [f"slope {f['slope']:.2f}, corr {f['corr']:.2f} ({f['frames']} frames)"
+                 for f in fit]  # fmt: skip
+        lines.append(f"| log(gt / pred) against log({label}) | {cells[0]} | {cells[1]} |")
     for key, title in (("categories", "category"), ("depth_bins", "ground-truth depth")):
         lines += ["", f"| {title} | pixels % | abs error (m) | signed (m) | share of the error % |",
                   "|---|---|---|---|---|"]  # fmt: skip
@@ -147,7 +201,7 @@ def format_markdown(model: dict, baseline: dict) -> str:
 
 def _loader(dataset, limit: int | None, batch_size: int) -> DataLoader:
     indices = range(len(dataset) if limit is None else min(limit, len(dataset)))
-    keys = ("image", "depth", "semantic2d")
+    keys = ("image", "depth", "semantic2d", "intrinsic")
     return DataLoader(
         Subset(dataset, list(indices)),
         batch_size=batch_size,
@@ -181,8 +235,9 @@ def run(
     with torch.no_grad():
         for batch in _loader(datamodule.datasets[split], limit, batch_size):
             gt, semantic = batch["depth"], batch["semantic2d"]
-            ours.update(model(batch["image"])["depth"][:, 0], gt, semantic)
-            baseline.update(mean_map.expand_as(gt), gt, semantic)
+            intrinsic = batch["intrinsic"]
+            ours.update(model(batch["image"])["depth"][:, 0], gt, semantic, intrinsic)
+            baseline.update(mean_map.expand_as(gt), gt, semantic, intrinsic)
     dataset = str(cfg.data.dataset)
     return {
         "checkpoint": str(checkpoint),
