@@ -1,11 +1,12 @@
-"""Training-step time of the 2D model + losses at the CPU default: NHWC against NCHW, or
-32-true against bf16-mixed autocast.
+"""Training-step time of the 2D model + losses at the CPU default: NHWC against NCHW, 32-true
+against bf16-mixed autocast, or the default depth decoder against one twice as wide.
 
 Usage: ``OMP_WAIT_POLICY=PASSIVE python benchmarks/model2d.py [--batch 8] [--steps 4] [--fp32]
-[--compare layout|precision]``. Both arms are timed in one process, alternating step by step,
-so machine noise hits both alike; the ratio is the figure to quote (``Model2D(channels_last=...)``,
-default True; ``--compare precision``: NHWC in float32 and under bfloat16 autocast, what
-``trainer.precision`` picks between, ``buol.precision``).
+[--compare layout|precision|depth-width]``. Both arms are timed in one process, alternating
+step by step, so machine noise hits both alike; the ratio is the figure to quote
+(``Model2D(channels_last=...)``, default True; ``--compare precision``: NHWC in float32 and
+under bfloat16 autocast, what ``trainer.precision`` picks between, ``buol.precision``;
+``--compare depth-width``: a lever on the depth error, ``docs/depth2d.md``).
 """
 
 from __future__ import annotations
@@ -42,15 +43,22 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--steps", type=int, default=4)
     parser.add_argument("--fp32", action="store_true", help="no bf16 autocast (layout arms)")
-    parser.add_argument("--compare", choices=("layout", "precision"), default="layout")
+    parser.add_argument("--compare", default="layout",
+                        choices=("layout", "precision", "depth-width"))  # fmt: skip
     args = parser.parse_args()
     torch.set_flush_denormal(True)  # as buol.pipeline.run does
     torch.manual_seed(0)
+    widths = {}  # --compare depth-width: the depth decoder at twice the CPU default's widths
     if args.compare == "layout":
         arms = {"NHWC": (True, not args.fp32), "NCHW": (False, not args.fp32)}
-    else:
+    elif args.compare == "precision":
         arms = {"32-true": (True, False), "bf16-mixed": (True, True)}
-    models = {k: Model2D(num_planes=50, channels_last=nhwc) for k, (nhwc, _) in arms.items()}
+    else:
+        arms = {"default": (True, not args.fp32), "depth x2": (True, not args.fp32)}
+        widths = {"depth x2": {"depth_decoder": (128, 64, 32, 16, 16), "depth_mff": 8,
+                               "depth_head": 16, "depth_mff_project": 16}}  # fmt: skip
+    models = {k: Model2D(num_planes=50, channels_last=nhwc, **widths.get(k, {}))
+              for k, (nhwc, _) in arms.items()}  # fmt: skip
     batch = batch_of(args.batch, (160, 120), 50)
     loss_fn = Loss2D()
     optimizers = {k: torch.optim.Adam(m.parameters(), lr=1e-4) for k, m in models.items()}
