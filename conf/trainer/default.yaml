@@ -3,7 +3,8 @@ accelerator: auto
 devices: 1
 num_nodes: 1  # trainer.num_nodes=2 with trainer=ddp on a cluster (docs/cluster.md)
 # bf16-mixed where the CPU (AVX512-BF16, AMX) or GPU computes bfloat16 natively, else
-# 32-true: emulated bfloat16 took 2.46x the time of 32-true on an AVX-512 Xeon (buol.precision).
+# 32-true: emulated bfloat16 took 2.46x the time of 32-true on an AVX-512 Xeon, 11x on an
+# AVX2-only EPYC (buol.precision).
 precision: ${buol.precision:}
 log_every_n_steps: 10
 enable_progress_bar: true

@@ -3,7 +3,8 @@
 bfloat16 autocast pays off only where the hardware computes bfloat16 natively. Measured with
 ``benchmarks/model2d.py`` (2D training step, batch 8, one thread): on a Xeon with AMX, bf16-mixed
 took ~35 % less CPU time than 32-true; on a Xeon with AVX-512 but neither AVX512-BF16 nor AMX
-(oneDNN then emulates bfloat16) it took 2.46× as long (4.61 s against 1.88 s per step).
+(oneDNN then emulates bfloat16) it took 2.46× as long (4.61 s against 1.88 s per step), on an
+AVX2-only AMD EPYC (Zen 3) 11.1× (29.5 s against 2.66 s, ``--compare precision``).
 """
 
 from __future__ import annotations
