@@ -24,7 +24,20 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
+
+
+def sweep_folder(name: str, root: Path) -> Path:
+    """``outputs/<name>/<time>`` under ``BUOL_ROOT`` when it is set, else under ``root``: where
+    ``paths.log_dir`` of conf/paths/default.yaml puts every run's outputs."""
+    stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    return Path(os.environ.get("BUOL_ROOT") or root).resolve() / "outputs" / name / stamp
+
+
+def threads_per_job(jobs: int) -> int:
+    """OMP threads of each of ``jobs`` processes: ``OMP_NUM_THREADS`` if set, else cores / jobs."""
+    return int(os.environ.get("OMP_NUM_THREADS", 0)) or max(1, (os.cpu_count() or 1) // jobs)
 
 
 @dataclass

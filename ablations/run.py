@@ -13,16 +13,14 @@ with the command, the commit it ran at and the wall time.
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 import time
-from datetime import datetime
 from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from ablations.pool import plan, run_pool
+from ablations.pool import plan, run_pool, sweep_folder, threads_per_job
 from ablations.report import render
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,7 +59,7 @@ def _pool(name: str, overrides: list[str], sweep: Path, jobs: int) -> tuple[list
         elif key != "+sweep":
             common.append(override)
     seeds, rows = grid["seed"].split(","), grid["+row"].split(",")
-    threads = int(os.environ.get("OMP_NUM_THREADS", 0)) or max(1, (os.cpu_count() or 1) // jobs)
+    threads = threads_per_job(jobs)
     failed = run_pool(plan(seeds, rows, common), sweep, jobs=jobs, threads=threads)
     how = f"a pool of {jobs} processes with {threads} thread(s) each (`ablations.pool`)"
     return failed, how
@@ -74,9 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     # +sweep=prior picks another sweep of ablations/conf/sweep; its report goes to a subfolder
     chosen = [o.split("=", 1)[1] for o in overrides if o.startswith("+sweep=")]
     name = chosen[-1] if chosen else "ablation"
-    stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
-    # paths.log_dir of conf/paths/default.yaml: outputs/ under BUOL_ROOT when it is set
-    sweep = Path(os.environ.get("BUOL_ROOT") or ROOT).resolve() / "outputs" / name / stamp
+    sweep = sweep_folder(name, ROOT)
     command = [
         sys.executable,
         "train.py",

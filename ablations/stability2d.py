@@ -17,11 +17,9 @@ from __future__ import annotations
 
 import argparse
 import csv
-import os
 import re
 import sys
 from dataclasses import dataclass
-from datetime import datetime
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,16 +117,14 @@ def table(runs: list[Run2D], target: float = 75.0, spread: float = 5.0) -> str:
 
 def train(seeds: list[str], precisions: list[str], jobs: int, overrides: list[str]) -> Path:
     """Train one 2D stage per (seed, precision) as a local pool; returns the sweep folder."""
-    from ablations.pool import Task, run_pool
+    from ablations.pool import Task, run_pool, sweep_folder, threads_per_job
 
-    # paths.log_dir of conf/paths/default.yaml: outputs/ under BUOL_ROOT when it is set
-    base = Path(os.environ.get("BUOL_ROOT") or ROOT).resolve() / "outputs" / "stability2d"
-    sweep = base / datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    sweep = sweep_folder("stability2d", ROOT)
     sweep.mkdir(parents=True)
     common = ["+sweep=ablation", "+row=buol", "stage=2d", "cache_2d=false", *overrides]
     tasks = [Task(f"2d_seed{s}_{p}", [*common, f"seed={s}", f"trainer.precision={p}"],
                   done_file="model2d.ckpt") for p in precisions for s in seeds]  # fmt: skip
-    threads = int(os.environ.get("OMP_NUM_THREADS", 0)) or max(1, (os.cpu_count() or 1) // jobs)
+    threads = threads_per_job(jobs)
     failed = run_pool(tasks, sweep, jobs=jobs, threads=threads)
     if failed:
         print(f"failed (logs: <folder>/process.log under {sweep}): {', '.join(failed)}")

@@ -56,11 +56,8 @@ def stage2d_key(cfg: DictConfig) -> str:
         data["synthetic"] = {k: v for k, v in data["synthetic"].items() if k not in ignored}
         data["synthetic"]["version"] = VERSION  # new generator bytes: a new 2D checkpoint
     trainer = {k: v for k, v in _container(cfg.trainer).items() if k != "enable_progress_bar"}
-    stage2d = _container(cfg.model.stage2d)
-    if not stage2d.get("bn_recalibration_batches"):  # off: keys of models cached before it existed
-        stage2d.pop("bn_recalibration_batches", None)
     payload = {
-        "stage2d": stage2d,
+        "stage2d": _container(cfg.model.stage2d),
         "data": data,
         "seed": cfg.seed,
         "budget": _container(cfg.budget.stage2d),
