@@ -359,3 +359,34 @@ def test_a_partial_oracle_replaces_only_the_named_outputs() -> None:
         oracle_keys("depth")
     with pytest.raises(ValueError, match="replaces only some 2D outputs"):
         with_ground_truth(None, batch, keys, num_classes=13)
+
+
+def test_depth_scale_is_the_squared_mean_log_ratio_per_frame() -> None:
+    b, h, w = 2, 4, 5
+    batch = _random_batch(b, h, w, 3)
+    loss = Loss2D(semantic=0, center=0, offset=0, depth=0, gradient=0, normal=0, occupancy=0,
+                  depth_scale=3.0)
+    pred = batch["depth"].unsqueeze(1).clamp_min(0.5) * torch.tensor([1.2, 0.7]).view(2, 1, 1, 1)
+    got = loss({"depth": pred}, batch)
+    assert set(got) == {"loss_depth_scale"}
+    frames = []  # naive: per frame, the mean of log(pred / gt) over the valid pixels, squared
+    for i in range(b):
+        logs = [
+            math.log(pred[i, 0, y, x].item() / batch["depth"][i, y, x].item())
+            for y in range(h)
+            for x in range(w)
+            if batch["depth"][i, y, x] > 0
+        ]
+        frames.append((sum(logs) / len(logs)) ** 2)
+    assert got["loss_depth_scale"].item() == pytest.approx(3.0 * sum(frames) / b, rel=1e-5)
+    # One right scale per frame costs nothing, whatever the shape error around it.
+    exact = batch["depth"].unsqueeze(1).clone()
+    assert loss({"depth": exact}, batch)["loss_depth_scale"].item() == pytest.approx(0, abs=1e-9)
+
+
+def test_depth_bias_init_sets_the_start_depth() -> None:
+    model = Model2D(image_size=(32, 24), num_planes=4, depth_bias_init=2.6)
+    bias = model.depth.heads["depth"][-1].bias
+    assert torch.all(bias == 2.6)
+    default = Model2D(image_size=(32, 24), num_planes=4).depth.heads["depth"][-1].bias
+    assert not torch.allclose(default, torch.full_like(default, 2.6))

@@ -29,6 +29,16 @@ def _log_l1(pred: Tensor, target: Tensor) -> Tensor:
     return torch.log((pred - target).abs() + 0.5) + LOG2
 
 
+def _frame_log_scale(pred: Tensor, gt: Tensor, valid: Tensor) -> Tensor:
+    """(B,) mean of log(pred / gt) over each frame's valid pixels (0 for a frame without).
+
+    Predictions below 1 cm are clamped (the head is unconstrained; log needs > 0).
+    """
+    log_ratio = torch.log(pred.clamp_min(0.01)) - torch.log(gt.clamp_min(0.01))
+    count = valid.flatten(1).sum(1).clamp_min(1.0)
+    return (log_ratio * valid).flatten(1).sum(1) / count
+
+
 def depth_gradients(depth: Tensor) -> tuple[Tensor, Tensor]:
     """Sobel derivatives of a depth map, replicate-padded so the border is not a fake edge.
 
@@ -70,13 +80,15 @@ class Loss2D(nn.Module):
     - ``loss_depth``: mean of log(|d - d*| + 0.5) + log 2 on valid pixels (d* > 0).
     - ``loss_gradient``: the same on the Sobel dx plus on dy, where the 3x3 window is valid.
     - ``loss_normal``: mean of |1 - cos(n, n*)|, n = (-dx, -dy, 1), on the same pixels.
+    - ``loss_depth_scale``: the squared mean of log(d / d*) over each frame's valid pixels,
+      averaged over frames: one wrong scale per frame (not in BUOL; off by default).
     - ``loss_occupancy2d``: BCE with logits summed over ``occupancy2d_weight``, divided by the
       number of valid-depth pixels.
 
     A term with weight 0 is not computed and not returned.
 
     Args:
-        semantic, center, offset, depth, gradient, normal, occupancy: term weights.
+        semantic, center, offset, depth, gradient, normal, depth_scale, occupancy: term weights.
         ignore_index: semantic label without loss.
         semantic_top_k: fraction of pixels kept by hard-pixel mining; 1 = off (official).
     """
@@ -90,6 +102,7 @@ class Loss2D(nn.Module):
         depth: float = 10.0,
         gradient: float = 10.0,
         normal: float = 10.0,
+        depth_scale: float = 0.0,
         occupancy: float = 0.1,
         ignore_index: int = 255,
         semantic_top_k: float = 1.0,
@@ -105,6 +118,7 @@ class Loss2D(nn.Module):
             "depth": depth,
             "gradient": gradient,
             "normal": normal,
+            "depth_scale": depth_scale,
             "occupancy2d": occupancy,
         }
         if any(w < 0 for w in self.weights.values()):
@@ -144,7 +158,7 @@ class Loss2D(nn.Module):
             weight = _check(batch, "offset_weight2d", (b, h, w), "batch").unsqueeze(1)
             # Summed over (dy, dx), divided by the number of weighted pixels (Panoptic-DeepLab).
             losses["offset2d"] = _weighted_mean((pred - target).abs(), weight, weight.sum())
-        if {"depth", "gradient", "normal", "occupancy2d"} & set(terms):
+        if {"depth", "gradient", "normal", "depth_scale", "occupancy2d"} & set(terms):
             losses.update(self._depth_terms(outputs, batch, terms, b, h, w))
         return {f"loss_{k}": v * self.weights[k] for k, v in losses.items()}
 
@@ -182,11 +196,13 @@ class Loss2D(nn.Module):
             mask = _check(batch, "occupancy2d_weight", (b, m, h, w), "batch")
             bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
             losses["occupancy2d"] = _weighted_mean(bce, mask, valid.sum())
-        if not {"depth", "gradient", "normal"} & set(terms):
+        if not {"depth", "gradient", "normal", "depth_scale"} & set(terms):
             return losses
         pred = _check(outputs, "depth", (b, 1, h, w), "outputs")
         if "depth" in terms:
             losses["depth"] = _weighted_mean(_log_l1(pred, gt), valid)
+        if "depth_scale" in terms:
+            losses["depth_scale"] = _frame_log_scale(pred, gt, valid).square().mean()
         # Derivatives are only trusted where the whole 3x3 Sobel window has valid depth.
         inner = -F.max_pool2d(-valid, 3, stride=1, padding=1)
         (dx, dy), (dx_gt, dy_gt) = depth_gradients(pred), depth_gradients(gt)

@@ -65,6 +65,7 @@ class Model2D(nn.Module):
         depth_mff_project: 1x1 reduction of the backbone levels before MFF (None = official).
         channels_last: run the convolutions in NHWC layout (a training step is ~1.5x faster on
             CPU, ``benchmarks/model2d.py``); outputs are in the default layout either way.
+        depth_bias_init: start value (metres) of the depth head's bias; None = PyTorch's.
     """
 
     def __init__(
@@ -89,6 +90,7 @@ class Model2D(nn.Module):
         depth_head: int = 8,
         depth_mff_project: int | None = 8,
         channels_last: bool = True,
+        depth_bias_init: float | None = None,
     ) -> None:
         super().__init__()
         width, height = image_size
@@ -123,6 +125,10 @@ class Model2D(nn.Module):
             head_channels=depth_head,
             mff_project=depth_mff_project,
         )
+        if depth_bias_init is not None:
+            # The head starts at a typical depth instead of 0 m, so that the first steps learn
+            # the scene rather than the offset (PyTorch's default initialisation otherwise).
+            nn.init.constant_(self.depth.heads["depth"][-1].bias, float(depth_bias_init))
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), False)
         self.layout = torch.channels_last if channels_last else torch.contiguous_format
