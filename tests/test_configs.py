@@ -37,6 +37,9 @@ def test_paper_experiment_sets_the_paper_scale():
     cfg = _compose("experiment=front3d_paper", "data.root=/nonexistent")
     assert cfg.data.grid_size == 256 and list(cfg.data.image_size) == [320, 240]
     assert cfg.model.stage2d.model.backbone == "resnet50"
+    # The CPU default starts the depth head at 2.6 m; the paper scale keeps PyTorch's init.
+    assert cfg.model.stage2d.model.depth_bias_init is None
+    assert _compose("data.root=/nonexistent").model.stage2d.model.depth_bias_init == 2.6
     assert cfg.budget.stage2d.max_steps == 50000 and cfg.budget.stage2d.batch_size == 32
     assert list(cfg.model.stage3d.scheduler.milestones) == [32000, 38000]
     model2d = instantiate(cfg.model.stage2d.model)

@@ -25,6 +25,7 @@ model:
       depth_mff: 16
       depth_head: 128
       depth_mff_project: null
+      depth_bias_init: null  # PyTorch's initialisation, as the official code
     loss:
       semantic_top_k: 1.0  # plain CE, as in BUOL's code
       depth: 10.0

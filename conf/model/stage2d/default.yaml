@@ -14,6 +14,13 @@ model:
   num_classes: 13
   num_planes: ${data.num_planes}
   image_size: ${data.image_size}
+  # Start value of the depth head's bias, metres: about the mean valid depth of the synthetic
+  # benchmark's 1000 training frames (2.64 m); null = PyTorch's initialisation (official). The
+  # head otherwise starts near 0 m and the first epoch spends itself on the offset (seeds 1-2
+  # were 13.0 and 2.4 m off after it). Measured at the 4-epoch budget, seeds 0-2: val depth
+  # error 0.434 / 0.523 / 0.453 -> 0.407 / 0.409 / 0.385 m, thing mIoU 79.8 / 81.7 / 82.0 ->
+  # 81.2 / 83.9 / 83.5 % (docs/depth2d.md).
+  depth_bias_init: 2.6
 loss:
   _target_: buol.models.losses2d.Loss2D
   # Official weights (configs/front.yaml of chtsy/buol) except depth / gradient / normal, 10 there:
