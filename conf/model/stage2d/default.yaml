@@ -25,8 +25,9 @@ loss:
   _target_: buol.models.losses2d.Loss2D
   # Official weights (configs/front.yaml of chtsy/buol) except depth / gradient / normal, 10 there:
   # trained from scratch for a few hundred CPU steps, the x10 depth terms dominated the shared
-  # backbone and the model predicted no thing pixel at all (measured); experiment=front3d_paper
-  # restores 10.
+  # backbone and the model predicted no thing pixel at all (measured); at the 4-epoch budget x10
+  # gave val thing mIoU 61.5 / 66.0 % against 79.8 / 80.4 (seeds 0, 3; docs/departures.md).
+  # experiment=front3d_paper restores 10.
   semantic: 1.0
   center: 200.0
   offset: 0.01
