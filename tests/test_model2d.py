@@ -379,7 +379,7 @@ def test_depth_scale_is_the_squared_mean_log_ratio_per_frame() -> None:
         ]
         frames.append((sum(logs) / len(logs)) ** 2)
     assert got["loss_depth_scale"].item() == pytest.approx(3.0 * sum(frames) / b, rel=1e-5)
-    # One right scale per frame costs nothing, whatever the shape error around it.
+    # The exact depth costs nothing.
     exact = batch["depth"].unsqueeze(1).clone()
     assert loss({"depth": exact}, batch)["loss_depth_scale"].item() == pytest.approx(0, abs=1e-9)
 

@@ -203,6 +203,8 @@ class Loss2D(nn.Module):
             losses["depth"] = _weighted_mean(_log_l1(pred, gt), valid)
         if "depth_scale" in terms:
             losses["depth_scale"] = _frame_log_scale(pred, gt, valid).square().mean()
+        if not {"gradient", "normal"} & set(terms):
+            return losses
         # Derivatives are only trusted where the whole 3x3 Sobel window has valid depth.
         inner = -F.max_pool2d(-valid, 3, stride=1, padding=1)
         (dx, dy), (dx_gt, dy_gt) = depth_gradients(pred), depth_gradients(gt)
