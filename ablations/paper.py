@@ -21,12 +21,14 @@ ROWS = {
     "bu_gtgeom": {"label": "BU, GT geometry", "lifted": "Semantics", "assignment": "category"},
     "buol_gtgeom": {"label": "BUOL, GT geometry", "lifted": "Semantics",
                     "assignment": "category"},
+    "bu_3d_gtgeom": {"label": "BU-3D, GT geometry", "lifted": "Semantics",
+                     "assignment": "category"},
     # The paper's x10 depth terms in the 2D loss (ablations/conf/sweep/depth.yaml; a probe).
     "bu_depth10": {"label": "BU, x10 depth", "lifted": "Semantics", "assignment": "category"},
     "buol_depth10": {"label": "BUOL, x10 depth", "lifted": "Semantics", "assignment": "category"},
 }
 PRIOR_ROWS = ("bu_gt2d", "bu_gt2d_noprior", "buol_gt2d", "buol_gt2d_noprior")
-GEOMETRY_ROWS = ("bu", "buol", "bu_gtgeom", "buol_gtgeom")
+GEOMETRY_ROWS = ("bu_3d", "bu", "buol", "bu_3d_gtgeom", "bu_gtgeom", "buol_gtgeom")
 DEPTH_ROWS = ("bu", "buol", "bu_depth10", "buol_depth10")
 VARIANT_ROWS = ("td_pd_random", "bu_3d", "bu", "buol")  # Table 4
 ASSIGNMENT_ROWS = ("td_pd_random", "td_pd_category", "bu")  # Table 5
@@ -93,6 +95,7 @@ PRIOR_ORDERINGS = (
 # Paired comparisons of the geometry diagnostic (trained 2D vs GT depth and occupancy).
 GEOMETRY_ORDERINGS = (
     ("buol_gtgeom", "bu_gtgeom", "BUOL > BU with ground-truth geometry"),
+    ("bu_gtgeom", "bu_3d_gtgeom", "BU > BU-3D with ground-truth geometry"),
     ("bu_gtgeom", "bu", "ground-truth geometry helps BU"),
     ("buol_gtgeom", "buol", "ground-truth geometry helps BUOL"),
 )
