@@ -390,3 +390,53 @@ def test_depth_bias_init_sets_the_start_depth() -> None:
     assert torch.all(bias == 2.6)
     default = Model2D(image_size=(32, 24), num_planes=4).depth.heads["depth"][-1].bias
     assert not torch.allclose(default, torch.full_like(default, 2.6))
+
+
+def test_depth_robust_false_is_the_plain_l1_and_its_gradient_does_not_fade() -> None:
+    b, h, w = 2, 4, 5
+    batch = _random_batch(b, h, w, 3)
+    pred = (batch["depth"].unsqueeze(1) + torch.linspace(-2, 2, h * w).view(1, 1, h, w))
+    pred.requires_grad_(True)
+    kwargs = dict(semantic=0, center=0, offset=0, gradient=0, normal=0, occupancy=0, depth=1.0)
+    plain = Loss2D(depth_robust=False, **kwargs)({"depth": pred}, batch)["loss_depth"]
+    robust = Loss2D(**kwargs)({"depth": pred}, batch)["loss_depth"]
+    errors = [  # naive: |pred - gt| over the valid pixels
+        abs(pred[i, 0, y, x].item() - batch["depth"][i, y, x].item())
+        for i in range(b) for y in range(h) for x in range(w) if batch["depth"][i, y, x] > 0
+    ]
+    assert plain.item() == pytest.approx(sum(errors) / len(errors), rel=1e-5)
+    logs = [math.log(e + 0.5) + math.log(2.0) for e in errors]
+    assert robust.item() == pytest.approx(sum(logs) / len(logs), rel=1e-5)
+    # Per pixel, the plain L1's gradient is the same for a 2 m error as for a 0.1 m one; the
+    # robust one's falls as 1 / (|e| + 0.5).
+    (grad,) = torch.autograd.grad(plain, pred)
+    valid = batch["depth"].unsqueeze(1) > 0
+    magnitudes = grad.abs()[valid & ((pred - batch["depth"].unsqueeze(1)).abs() > 1e-3)]
+    assert torch.allclose(magnitudes, magnitudes[0].expand_as(magnitudes))
+
+
+def test_depth_robust_false_makes_the_gradient_term_a_plain_l1_of_the_sobel_derivatives() -> None:
+    b, h, w = 1, 5, 6
+    batch = _random_batch(b, h, w, 3)
+    pred = batch["depth"].unsqueeze(1) * 1.3 + 0.2
+    kwargs = dict(semantic=0, center=0, offset=0, depth=0, normal=0, occupancy=0, gradient=1.0)
+    got = Loss2D(depth_robust=False, **kwargs)({"depth": pred}, batch)["loss_gradient"].item()
+    gt = batch["depth"][0]
+    sobel = [[-1, 0, 1], [-2, 0, 2], [-1, 0, 1]]
+
+    def at(img, y, x):  # replicate padding
+        return img[min(max(y, 0), h - 1), min(max(x, 0), w - 1)].item()
+
+    def derivatives(img, y, x):
+        dx = sum(sobel[i][j] * at(img, y + i - 1, x + j - 1) for i in range(3) for j in range(3))
+        dy = sum(sobel[j][i] * at(img, y + i - 1, x + j - 1) for i in range(3) for j in range(3))
+        return dx, dy
+
+    errors = []  # naive: pixels whose whole 3x3 window has valid depth
+    for y in range(h):
+        for x in range(w):
+            if all(at(gt, y + i, x + j) > 0 for i in (-1, 0, 1) for j in (-1, 0, 1)):
+                (px, py), (gx, gy) = derivatives(pred[0, 0], y, x), derivatives(gt, y, x)
+                errors.append(abs(px - gx) + abs(py - gy))
+    assert errors, "the random batch needs some fully valid 3x3 windows"
+    assert got == pytest.approx(sum(errors) / len(errors), rel=1e-4)

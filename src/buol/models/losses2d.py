@@ -24,9 +24,12 @@ def _weighted_mean(values: Tensor, weight: Tensor, total: Tensor | None = None) 
     return (values * weight).sum() / total.clamp_min(1e-12)
 
 
-def _log_l1(pred: Tensor, target: Tensor) -> Tensor:
-    """Hu et al.'s robust error log(|pred - target| + 0.5), shifted by log 2 to be 0 at equality."""
-    return torch.log((pred - target).abs() + 0.5) + LOG2
+def _log_l1(pred: Tensor, target: Tensor, robust: bool = True) -> Tensor:
+    """Hu et al.'s robust error log(|pred - target| + 0.5), shifted by log 2 to be 0 at equality;
+    with ``robust=False`` the plain |pred - target| (its gradient does not fade for large errors).
+    """
+    error = (pred - target).abs()
+    return torch.log(error + 0.5) + LOG2 if robust else error
 
 
 def _frame_log_scale(pred: Tensor, gt: Tensor, valid: Tensor) -> Tensor:
@@ -77,7 +80,8 @@ class Loss2D(nn.Module):
       losses, that fraction of the batch's pixels (a departure from BUOL's code).
     - ``loss_center2d``: squared error on ``center_weight2d`` pixels, normalised by their weight.
     - ``loss_offset2d``: L1 of (dy, dx), summed over both, on ``offset_weight2d`` pixels.
-    - ``loss_depth``: mean of log(|d - d*| + 0.5) + log 2 on valid pixels (d* > 0).
+    - ``loss_depth``: mean of log(|d - d*| + 0.5) + log 2 on valid pixels (d* > 0); with
+      ``depth_robust=False`` the mean of |d - d*| (metres; not in BUOL).
     - ``loss_gradient``: the same on the Sobel dx plus on dy, where the 3x3 window is valid.
     - ``loss_normal``: mean of |1 - cos(n, n*)|, n = (-dx, -dy, 1), on the same pixels.
     - ``loss_depth_scale``: the squared mean of log(d / d*) over each frame's valid pixels,
@@ -91,6 +95,8 @@ class Loss2D(nn.Module):
         semantic, center, offset, depth, gradient, normal, depth_scale, occupancy: term weights.
         ignore_index: semantic label without loss.
         semantic_top_k: fraction of pixels kept by hard-pixel mining; 1 = off (official).
+        depth_robust: Hu et al.'s log error in the depth and gradient terms (official); False
+            = plain L1.
     """
 
     def __init__(
@@ -106,11 +112,12 @@ class Loss2D(nn.Module):
         occupancy: float = 0.1,
         ignore_index: int = 255,
         semantic_top_k: float = 1.0,
+        depth_robust: bool = True,
     ) -> None:
         super().__init__()
         if not 0 < semantic_top_k <= 1:
             raise ValueError(f"Loss2D semantic_top_k must be in (0, 1], got {semantic_top_k}")
-        self.semantic_top_k = semantic_top_k
+        self.semantic_top_k, self.depth_robust = semantic_top_k, depth_robust
         self.weights = {
             "semantic2d": semantic,
             "center2d": center,
@@ -182,9 +189,8 @@ class Loss2D(nn.Module):
         k = max(1, int(self.semantic_top_k * ce.numel()))
         return (ce * weight).flatten().topk(k, sorted=False).values.mean()
 
-    @staticmethod
     def _depth_terms(
-        outputs: dict, batch: dict, terms: list[str], b: int, h: int, w: int
+        self, outputs: dict, batch: dict, terms: list[str], b: int, h: int, w: int
     ) -> dict[str, Tensor]:
         gt = _check(batch, "depth", (b, h, w), "batch").unsqueeze(1)
         valid = (gt > 0).to(gt.dtype)
@@ -200,7 +206,7 @@ class Loss2D(nn.Module):
             return losses
         pred = _check(outputs, "depth", (b, 1, h, w), "outputs")
         if "depth" in terms:
-            losses["depth"] = _weighted_mean(_log_l1(pred, gt), valid)
+            losses["depth"] = _weighted_mean(_log_l1(pred, gt, self.depth_robust), valid)
         if "depth_scale" in terms:
             losses["depth_scale"] = _frame_log_scale(pred, gt, valid).square().mean()
         if not {"gradient", "normal"} & set(terms):
@@ -209,7 +215,8 @@ class Loss2D(nn.Module):
         inner = -F.max_pool2d(-valid, 3, stride=1, padding=1)
         (dx, dy), (dx_gt, dy_gt) = depth_gradients(pred), depth_gradients(gt)
         if "gradient" in terms:
-            err = _log_l1(dx, dx_gt) + _log_l1(dy, dy_gt)
+            robust = self.depth_robust
+            err = _log_l1(dx, dx_gt, robust) + _log_l1(dy, dy_gt, robust)
             losses["gradient"] = _weighted_mean(err, inner)
         if "normal" in terms:
             ones = torch.ones_like(dx)
