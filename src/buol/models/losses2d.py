@@ -24,7 +24,7 @@ def _weighted_mean(values: Tensor, weight: Tensor, total: Tensor | None = None) 
     return (values * weight).sum() / total.clamp_min(1e-12)
 
 
-def _log_l1(pred: Tensor, target: Tensor, robust: bool = True) -> Tensor:
+def _depth_error(pred: Tensor, target: Tensor, robust: bool = True) -> Tensor:
     """Hu et al.'s robust error log(|pred - target| + 0.5), shifted by log 2 to be 0 at equality;
     with ``robust=False`` the plain |pred - target| (its gradient does not fade for large errors).
     """
@@ -206,7 +206,7 @@ class Loss2D(nn.Module):
             return losses
         pred = _check(outputs, "depth", (b, 1, h, w), "outputs")
         if "depth" in terms:
-            losses["depth"] = _weighted_mean(_log_l1(pred, gt, self.depth_robust), valid)
+            losses["depth"] = _weighted_mean(_depth_error(pred, gt, self.depth_robust), valid)
         if "depth_scale" in terms:
             losses["depth_scale"] = _frame_log_scale(pred, gt, valid).square().mean()
         if not {"gradient", "normal"} & set(terms):
@@ -216,7 +216,7 @@ class Loss2D(nn.Module):
         (dx, dy), (dx_gt, dy_gt) = depth_gradients(pred), depth_gradients(gt)
         if "gradient" in terms:
             robust = self.depth_robust
-            err = _log_l1(dx, dx_gt, robust) + _log_l1(dy, dy_gt, robust)
+            err = _depth_error(dx, dx_gt, robust) + _depth_error(dy, dy_gt, robust)
             losses["gradient"] = _weighted_mean(err, inner)
         if "normal" in terms:
             ones = torch.ones_like(dx)
