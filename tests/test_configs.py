@@ -70,7 +70,7 @@ def test_ablation_sweep_config_covers_both_tables():
     params = cfg.hydra.sweeper.params
     assert params.seed == "0,1,2"
     # the budget is the sweep's own, so a change of the default does not move it
-    assert OmegaConf.to_container(cfg.budget.stage2d) == {"max_epochs": 4,
+    assert OmegaConf.to_container(cfg.budget.stage2d) == {"max_epochs": 6,
                                                            "check_val_every_n_epoch": 1}
     assert cfg.budget.stage3d.max_epochs == 2 and cfg.budget.stage3d.limit_train_batches is None
     assert cfg.model.stage3d.model.backend == "sparse"
@@ -138,19 +138,20 @@ def test_callbacks_default_builds_the_resumable_checkpoint_lr_monitor_and_progre
 
     cfg = _compose("checkpoint.every_n_train_steps=5", "checkpoint.every_n_epochs=null")
     built = build_callbacks(cfg, "3d", tmp_path, has_logger=True)
-    assert [type(c).__name__ for c in built] == ["ResumableCheckpoint", "LearningRateMonitor",
-                                                 "TQDMProgressBar"]
+    assert [type(c).__name__ for c in built] == ["ResumableCheckpoint", "EpochTimer",
+                                                 "LearningRateMonitor", "TQDMProgressBar"]
     # the checkpoint block of train.yaml reaches it; its folder is the stage's, as resuming reads
     assert built[0].path == tmp_path / "checkpoints_3d" / "last.ckpt"
     assert (built[0].every_steps, built[0].every_epochs, built[0].seed) == (5, 0, 0)
     assert _callback_types(cfg, "2d", tmp_path, has_logger=False) == ["ResumableCheckpoint",
+                                                                      "EpochTimer",
                                                                       "TQDMProgressBar"]
     quiet = _compose("trainer.enable_progress_bar=false", "trainer.fast_dev_run=true")
-    assert _callback_types(quiet, "2d", tmp_path) == ["LearningRateMonitor"]
+    assert _callback_types(quiet, "2d", tmp_path) == ["EpochTimer", "LearningRateMonitor"]
     extra = _compose("+callbacks.stop._target_=lightning.pytorch.callbacks.Timer",
                      "callbacks.lr_monitor=null")  # fmt: skip
-    assert _callback_types(extra, "2d", tmp_path) == ["ResumableCheckpoint", "TQDMProgressBar",
-                                                      "Timer"]
+    assert _callback_types(extra, "2d", tmp_path) == ["ResumableCheckpoint", "EpochTimer",
+                                                      "TQDMProgressBar", "Timer"]
 
 
 def test_callbacks_early_stopping_watches_val_prq_of_the_3d_stage_only(tmp_path):

@@ -10,6 +10,8 @@ resumable_checkpoint:
   every_n_train_steps: ${checkpoint.every_n_train_steps}
   every_n_epochs: ${checkpoint.every_n_epochs}
   seed: ${seed}
+epoch_timer:  # time/train_epoch_s: the wall time of every training epoch
+  _target_: buol.callbacks.EpochTimer
 lr_monitor:  # left out with logger=none (it needs a logger)
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step

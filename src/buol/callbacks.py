@@ -10,11 +10,15 @@ rather than on their own options, so they are completed or left out here:
   ``fast_dev_run`` cannot be resumed and gets none, as Lightning documents for that mode;
 - ``LearningRateMonitor`` needs a logger: left out with ``logger=none``;
 - a progress bar is left out with ``trainer.enable_progress_bar=false`` (Lightning refuses both).
+
+``EpochTimer`` logs each training epoch's wall time (``time/train_epoch_s``), so a run's logs
+show what an epoch costs and speed changes can be read off two runs' ``metrics.csv``.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 import hydra
@@ -53,3 +57,17 @@ def build_callbacks(cfg: DictConfig, stage: str, output_dir: Path, *, has_logger
             continue
         callbacks.append(hydra.utils.instantiate(conf, **extra))
     return callbacks
+
+
+class EpochTimer(Callback):
+    """Log the wall time of every training epoch, in seconds, as ``time/train_epoch_s``."""
+
+    def __init__(self) -> None:
+        self._start: float | None = None
+
+    def on_train_epoch_start(self, trainer, pl_module) -> None:
+        self._start = time.perf_counter()
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        if self._start is not None:  # the validation of the epoch is not counted
+            pl_module.log("time/train_epoch_s", time.perf_counter() - self._start)
