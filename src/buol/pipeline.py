@@ -231,6 +231,9 @@ def train_3d(
 ) -> dict[str, float]:
     """Train the 3D stage on a frozen 2D model and test it; returns the test metrics, those of
     the last validation and ``preview`` (``Stage3D.test_preview``)."""
+    # From the seed, whether the 2D model was trained in this process (which drew from the
+    # generators) or came from the cache or ckpt_2d: one seeded run, one 3D stage.
+    L.seed_everything(cfg.seed, workers=True)
     # A stored 2D config reaches Stage3D as plain data, which checks it against this run's;
     # given to Hydra, a `_target_` nested in it would be instantiated.
     module = hydra.utils.instantiate(cfg.model.stage3d, _partial_=True)(**_frozen_2d(cfg, ckpt_2d))
