@@ -20,6 +20,7 @@ from buol.lit.common import (
     total_loss,
 )
 from buol.lit.frozen2d import build_frozen, check_compatible, load_model2d
+from buol.lit.memo2d import Outputs2DMemo
 from buol.lit.stage2d import STAGE_KEY
 from buol.lit.visual import front_view, log_category_chart, log_samples
 from buol.models.grouping2d import panoptic2d
@@ -55,6 +56,8 @@ class Stage3D(L.LightningModule):
         model2d_config: filled in automatically; stored so the checkpoint is self-contained.
         trust_checkpoint: load ``model2d_checkpoint`` even when it needs more than
             weights-only unpickling (``buol.safe_load``); only for a file the user trusts.
+        outputs2d_memory_gb: GB of the frozen 2D model's outputs on the training frames kept
+            for the later epochs (``buol.lit.memo2d``); 0 recomputes them every epoch.
     """
 
     def __init__(
@@ -74,6 +77,7 @@ class Stage3D(L.LightningModule):
         model2d_config: dict | None = None,
         oracle2d: bool | Sequence[str] = False,
         trust_checkpoint: bool = False,
+        outputs2d_memory_gb: float = 0.0,
         **_: Any,
     ) -> None:
         super().__init__()
@@ -105,6 +109,7 @@ class Stage3D(L.LightningModule):
         self.num_samples = num_samples
         self.oracle2d = oracle_keys(oracle2d)  # () for none, ORACLE_KEYS for all
         self._samples: list = []
+        self.memo2d = Outputs2DMemo(int(outputs2d_memory_gb * 2**30))
         # (G, 3G, 3) uint8 input | predicted | GT front views of the first test frame, and its name
         self.test_preview: tuple | None = None
 
@@ -137,20 +142,28 @@ class Stage3D(L.LightningModule):
             classes[b, 1 : len(p.classes) + 1] = p.classes
         return instance2d, classes
 
-    def outputs2d(self, image: Tensor, batch: dict | None) -> dict[str, Tensor]:
+    def outputs2d(
+        self, image: Tensor, batch: dict | None, frames: Sequence[str] | None = None
+    ) -> dict[str, Tensor]:
         """The frozen 2D model's outputs on (B, 3, H, W) ``image``, with those that
-        ``oracle2d`` names taken from ``batch``'s ground truth instead."""
+        ``oracle2d`` names taken from ``batch``'s ground truth instead. With the B training
+        ``frames`` named, the model's outputs come from (and go to) ``self.memo2d``."""
         if not self.oracle2d:
-            return self.model2d(image)
+            return self.memo2d.outputs(frames, image, self.model2d)
         if batch is None:
             raise ValueError("oracle2d lifts ground-truth 2D: it needs the dataset batch")
         full = set(self.oracle2d) == set(ORACLE_KEYS)
-        predicted = None if full else self.model2d(image)
+        predicted = None if full else self.memo2d.outputs(frames, image, self.model2d)
         return with_ground_truth(predicted, batch, self.oracle2d, num_classes=NUM_LOGITS)
 
-    def model_step(self, batch: dict) -> tuple[dict[str, Tensor], dict[str, Any]]:
+    def model_step(
+        self, batch: dict, memo: bool = False
+    ) -> tuple[dict[str, Tensor], dict[str, Any]]:
+        """Named losses and outputs of ``batch``; ``memo``: a training batch, whose 2D outputs
+        may come from ``self.memo2d`` (only the training split: names are unique per split)."""
+        frames = batch.get("frame") if memo else None
         with torch.no_grad():
-            out2d = self.outputs2d(batch["image"], batch)
+            out2d = self.outputs2d(batch["image"], batch, frames)
         pan2d = self._panoptic2d(out2d) if self.needs_panoptic2d else None
         extra = {}
         if self.lifting.mode == "instance":
@@ -176,7 +189,8 @@ class Stage3D(L.LightningModule):
         return losses, {"out2d": out2d, "pan2d": pan2d, "lifted": lifted, "out3d": out3d}
 
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
-        return log_training_loss(self, self.model_step(batch)[0], batch["image"].shape[0])
+        losses = self.model_step(batch, memo=True)[0]
+        return log_training_loss(self, losses, batch["image"].shape[0])
 
     # ------------------------------------------------------------------ evaluation
     def predict_panoptic(self, batch: dict, outputs: dict) -> list[dict[str, Tensor]]:
