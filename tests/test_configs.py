@@ -105,6 +105,20 @@ def test_paper_experiment_keeps_the_effective_batch_of_8_with_the_memory_recipe(
     assert ddp.trainer.num_nodes == 2 and ddp.trainer.strategy == "ddp"
 
 
+@pytest.mark.parametrize(("sweep", "row"), [("geometry", "bu_gtgeom"), ("geometry", "buol_gtgeom"),
+                                            ("prior", "buol_gt2d_noprior")])
+def test_diagnostic_sweeps_reuse_the_ablations_2d_model(sweep, row):
+    """Their rows pair with the ablation's of the same seed: one cached 2D model per seed, so the
+    diagnostics train no 2D model of their own."""
+    from buol.stage2d_cache import stage2d_key
+
+    search = f"hydra.searchpath=[file://{ABLATION_CONF}]"
+    base = _compose(search, "+sweep=ablation", "+row=bu", "seed=1")
+    assert stage2d_key(_compose(search, f"+sweep={sweep}", f"+row={row}", "seed=1")) == (
+        stage2d_key(base)
+    )
+
+
 @pytest.mark.parametrize("row", ["bu_depth10", "buol_depth10"])
 def test_depth_probe_rows_change_only_the_2d_depth_weights(row):
     """The depth probe's rows are the ablation's bu / buol with the paper's x10 depth terms."""

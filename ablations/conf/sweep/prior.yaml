@@ -2,7 +2,8 @@
 # The semantic prior's A/B: BU and BUOL on ground-truth 2D (model.stage3d.oracle2d:
 # the lifting reads the GT depth, semantics, instances and multi-plane occupancy), with and
 # without the prior, at the ablation sweep's 3D budget. The 2D model is only built, not used;
-# it comes from the same per-seed cache as the ablation (hence the ablation's 2D budget here).
+# it comes from the same per-seed cache as the ablation (hence the ablation's 2D budget here,
+# 6 epochs; 4 when its results were measured, which the ground-truth 2D leaves unchanged).
 #   python -m ablations.run +sweep=prior      (report in ablations/results/prior)
 defaults:
   - override /logger: default
@@ -14,8 +15,8 @@ model:
       backend: dense
 budget:
   stage2d:
-    max_epochs: 4
-    check_val_every_n_epoch: 2
+    max_epochs: 6
+    check_val_every_n_epoch: 1  # as the ablation's (2 before: a 2D key, and a 2D model, of its own)
   stage3d:
     max_epochs: 1
     limit_train_batches: 75

@@ -47,7 +47,7 @@ grouping: centers2d
 oracle2d: false
 # GB of host memory for the frozen 2D model's outputs on the training frames, computed in the
 # first 3D epoch and reused by the later ones (buol.lit.memo2d; the same outputs, so the same
-# training); 0 recomputes them every epoch. The synthetic benchmark's 1000 frames take 1.3 GB.
+# training); 0 recomputes them every epoch. The synthetic benchmark's 1000 frames take 1.2 GB.
 outputs2d_memory_gb: 2.0
 grouping_options:
   surface_threshold: 1.5
