@@ -15,13 +15,15 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the ablations package at the root
+
+from ablations.pool import Task, run_pool  # noqa: E402
+
 ARMS = {"recompute": "model.stage3d.outputs2d_memory_gb=0", "memo": None}
 
 
@@ -37,24 +39,19 @@ def epoch_seconds(run_dir: Path) -> list[float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=None, help="run folders (default: a temp dir)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="run folders (default: a new temp dir; an arm already done there "
+                             "is not run again)")  # fmt: skip
     args, overrides = parser.parse_known_args()
     if not any(o.startswith("ckpt_2d=") for o in overrides):
         parser.error("ckpt_2d=PATH (a Stage2D checkpoint, e.g. a sweep's 2d_seed0/model2d.ckpt)")
     defaults = [o for o in ("seed=0", "+row=bu") if o.split("=")[0] not in
                 {x.split("=")[0] for x in overrides}]  # fmt: skip
     out = args.out or Path(tempfile.mkdtemp(prefix="buol-memo2d-"))
-    env = os.environ | {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    procs = {}
-    for arm, extra in ARMS.items():
-        command = [sys.executable, "train.py", "--config-dir", "ablations/conf", "+sweep=ablation",
-                   "hydra.mode=RUN", f"hydra.run.dir={out / arm}", *defaults,
-                   *overrides, *([extra] if extra else [])]  # fmt: skip
-        (out / arm).mkdir(parents=True, exist_ok=True)
-        with open(out / arm / "process.log", "wb") as log:
-            procs[arm] = subprocess.Popen(command, cwd=ROOT, env=env, stdout=log,
-                                          stderr=subprocess.STDOUT)  # fmt: skip
-    if any(p.wait() for p in procs.values()):
+    tasks = [Task(arm, ["+sweep=ablation", *defaults, *overrides, *([extra] if extra else [])])
+             for arm, extra in ARMS.items()]  # fmt: skip
+    # the sweep's own pool: one process per arm, one thread each, <out>/<arm>/process.log
+    if run_pool(tasks, out, jobs=2, threads=1):
         sys.exit(f"an arm failed: see {out}/*/process.log")
     tests = {arm: json.loads((out / arm / "test_metrics.json").read_text()) for arm in ARMS}
     times = {arm: epoch_seconds(out / arm) for arm in ARMS}

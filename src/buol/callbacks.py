@@ -60,7 +60,8 @@ def build_callbacks(cfg: DictConfig, stage: str, output_dir: Path, *, has_logger
 
 
 class EpochTimer(Callback):
-    """Log the wall time of every training epoch, in seconds, as ``time/train_epoch_s``."""
+    """Log the wall time of every training epoch, in seconds, as ``time/train_epoch_s`` (with
+    the epoch's validation pass, if it has one)."""
 
     def __init__(self) -> None:
         self._start: float | None = None
@@ -69,5 +70,6 @@ class EpochTimer(Callback):
         self._start = time.perf_counter()
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
-        if self._start is not None:  # the validation of the epoch is not counted
+        # Lightning runs an end-of-epoch validation before this hook: its time is included
+        if self._start is not None:
             pl_module.log("time/train_epoch_s", time.perf_counter() - self._start)

@@ -45,9 +45,9 @@ grouping: centers2d
 # Lift the ground-truth 2D targets instead of the 2D model's predictions: the 3D stage's upper
 # bound (docs/results.md).
 oracle2d: false
-# GB of host memory for the frozen 2D model's outputs on the training frames, computed in the
+# GiB of host memory for the frozen 2D model's outputs on the training frames, computed in the
 # first 3D epoch and reused by the later ones (buol.lit.memo2d; the same outputs, so the same
-# training); 0 recomputes them every epoch. The synthetic benchmark's 1000 frames take 1.2 GB.
+# training); 0 recomputes them every epoch. The synthetic benchmark's 1000 frames take 1.2 GiB.
 outputs2d_memory_gb: 2.0
 grouping_options:
   surface_threshold: 1.5

@@ -2,7 +2,7 @@
 
 The 2D model is frozen and in eval mode, and the training frames are not augmented, so a frame's
 2D outputs are the same in every epoch: computing them once saves the 2D forward of every later
-epoch (about 0.30 s of a 2.46 s one-thread 3D step on the synthetic benchmark, docs/benchmarks.md).
+epoch (the ablation's second 3D epoch in 0.79x the time, docs/benchmarks.md).
 """
 
 from __future__ import annotations

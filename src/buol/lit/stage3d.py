@@ -56,7 +56,7 @@ class Stage3D(L.LightningModule):
         model2d_config: filled in automatically; stored so the checkpoint is self-contained.
         trust_checkpoint: load ``model2d_checkpoint`` even when it needs more than
             weights-only unpickling (``buol.safe_load``); only for a file the user trusts.
-        outputs2d_memory_gb: GB of the frozen 2D model's outputs on the training frames kept
+        outputs2d_memory_gb: GiB of the frozen 2D model's outputs on the training frames kept
             for the later epochs (``buol.lit.memo2d``); 0 recomputes them every epoch.
     """
 
