@@ -106,7 +106,9 @@ def test_paper_experiment_keeps_the_effective_batch_of_8_with_the_memory_recipe(
 
 
 @pytest.mark.parametrize(("sweep", "row"), [("geometry", "bu_gtgeom"), ("geometry", "buol_gtgeom"),
-                                            ("prior", "buol_gt2d_noprior")])
+                                            ("prior", "buol_gt2d_noprior"),
+                                            ("depth_error", "bu_err50"),
+                                            ("depth_error", "buol_err0")])
 def test_diagnostic_sweeps_reuse_the_ablations_2d_model(sweep, row):
     """Their rows pair with the ablation's of the same seed: one cached 2D model per seed, so the
     diagnostics train no 2D model of their own."""
@@ -117,6 +119,18 @@ def test_diagnostic_sweeps_reuse_the_ablations_2d_model(sweep, row):
     assert stage2d_key(_compose(search, f"+sweep={sweep}", f"+row={row}", "seed=1")) == (
         stage2d_key(base)
     )
+
+
+@pytest.mark.parametrize(("row", "scale"), [("bu_err0", 0.0), ("buol_err50", 0.5),
+                                          ("bu_err80", 0.8)])
+def test_depth_error_rows_are_the_ablations_rows_with_only_the_depth_error_scaled(row, scale):
+    search = f"hydra.searchpath=[file://{ABLATION_CONF}]"
+    base = _compose(search, "+sweep=ablation", f"+row={row.rsplit('_', 1)[0]}")
+    probe = _compose(search, "+sweep=depth_error", f"+row={row}")
+    assert base.model.stage3d.depth_error_scale == 1.0
+    assert probe.model.stage3d.depth_error_scale == scale and probe.row_name == row
+    probe.model.stage3d.depth_error_scale = 1.0
+    assert probe.model == base.model and probe.budget == base.budget and probe.data == base.data
 
 
 @pytest.mark.parametrize("row", ["bu_depth10", "buol_depth10"])

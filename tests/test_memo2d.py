@@ -7,7 +7,7 @@ import json
 
 import pytest
 import torch
-from test_pipeline import data_root, tiny_config  # noqa: F401 - data_root: a fixture
+from test_pipeline import assert_3d_stage_learned, data_root, tiny_config  # noqa: F401 - data_root: a fixture
 
 from buol.lit.memo2d import Outputs2DMemo
 from buol.pipeline import run
@@ -75,8 +75,9 @@ def test_bad_arguments_are_named():
 def test_two_3d_epochs_train_the_same_model_with_or_without_the_memo(tmp_path, data_root):  # noqa: F811
     """End to end on the tiny benchmark, two 3D epochs of 3 shuffled batches: a run that trains
     the 2D model and recomputes its outputs, then one that takes the same model from the cache
-    and keeps its outputs, end with the same 3D weights and test metrics."""
-    common = ["trainer.limit_val_batches=1", "budget.stage2d.max_epochs=1",
+    and keeps its outputs, end with the same 3D weights and test metrics (BU: a tiny BUOL run on
+    a one-step 2D model lifts nothing, so its weights would not move)."""
+    common = ["model=bu", "trainer.limit_val_batches=1", "budget.stage2d.max_epochs=1",
               "trainer.limit_train_batches=1", "budget.stage3d.max_epochs=2",
               "budget.stage3d.limit_test_batches=1",
               f"paths.cache_dir={tmp_path}/cache"]  # fmt: skip
@@ -87,6 +88,7 @@ def test_two_3d_epochs_train_the_same_model_with_or_without_the_memo(tmp_path, d
         )
         run(cfg)
         folder = tmp_path / str(gb) / "run"
+        assert_3d_stage_learned(folder)
         state = torch.load(folder / "model3d.ckpt", map_location="cpu", weights_only=False)
         results[gb] = (json.loads((folder / "test_metrics.json").read_text()), state)
         # the EpochTimer callback (conf/callbacks/default.yaml): one wall time per 3D epoch

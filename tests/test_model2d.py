@@ -10,7 +10,7 @@ import torchvision
 
 from buol.models import Loss2D, Model2D
 from buol.models.losses2d import depth_gradients
-from buol.models.oracle2d import oracle_keys, oracle_outputs, with_ground_truth
+from buol.models.oracle2d import oracle_keys, oracle_outputs, scale_depth_error, with_ground_truth
 
 TINY = {  # a still smaller model than the CPU default, for the gradient tests
     "semantic_aspp": 16,
@@ -359,6 +359,29 @@ def test_a_partial_oracle_replaces_only_the_named_outputs() -> None:
         oracle_keys("depth")
     with pytest.raises(ValueError, match="replaces only some 2D outputs"):
         with_ground_truth(None, batch, keys, num_classes=13)
+
+
+def test_scale_depth_error_matches_a_naive_loop_and_keeps_invalid_pixels() -> None:
+    """d* + s (d - d*) where the ground truth is valid, the prediction elsewhere."""
+    gen = torch.Generator().manual_seed(0)
+    predicted = 0.5 + 4 * torch.rand(2, 1, 3, 4, generator=gen)
+    target = 0.5 + 4 * torch.rand(2, 3, 4, generator=gen)
+    target[0, 1, 2] = target[1, 0, 0] = 0.0  # invalid
+    for scale in (0.0, 0.3, 1.0):
+        out = scale_depth_error(predicted, target, scale)
+        assert out.shape == predicted.shape
+        for b, y, x in torch.cartesian_prod(torch.arange(2), torch.arange(3), torch.arange(4)):
+            d, t = float(predicted[b, 0, y, x]), float(target[b, y, x])
+            expected = d if t == 0 else t + scale * (d - t)
+            assert float(out[b, 0, y, x]) == pytest.approx(expected, abs=1e-6)
+    assert torch.equal(scale_depth_error(predicted, target, 1.0), predicted)
+    valid = target.unsqueeze(1) > 0
+    error = (scale_depth_error(predicted, target, 0.3) - target.unsqueeze(1))[valid].abs()
+    torch.testing.assert_close(error, 0.3 * (predicted - target.unsqueeze(1))[valid].abs())
+    with pytest.raises(ValueError, match=r"in \[0, 1\], got 1.5"):
+        scale_depth_error(predicted, target, 1.5)
+    with pytest.raises(ValueError, match=r"predicted depth \(2, 1, 3, 4\) does not match"):
+        scale_depth_error(predicted, target[:, :2], 0.5)
 
 
 def test_depth_scale_is_the_squared_mean_log_ratio_per_frame() -> None:

@@ -48,6 +48,16 @@ def tiny_config(tmp: Path, data_root: Path, *overrides: str) -> DictConfig:
         )
 
 
+def assert_3d_stage_learned(folder: Path) -> None:
+    """The run's 3D model got gradients: Adam's first moment is non-zero somewhere. (A tiny BUOL
+    run on a one-step 2D model lifts no voxel, so its 3D stage trains nothing: comparisons of
+    such runs' weights would hold whatever the code did.)"""
+    last = torch.load(folder / "checkpoints_3d" / "last.ckpt", map_location="cpu",
+                      weights_only=False)
+    moments = [s["exp_avg"] for s in last["optimizer_states"][0]["state"].values()]
+    assert moments and any(bool(m.abs().max() > 0) for m in moments), f"{folder}: no 3D gradient"
+
+
 @pytest.fixture(scope="session")
 def data_root(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("synthetic") / "tiny"
@@ -204,3 +214,25 @@ def test_ckpt_path_resumes_the_3d_stage(tmp_path, data_root):
     )  # fmt: skip
     with pytest.raises(Exception, match=r"Stage3D checkpoint is incompatible.*num_planes=25"):
         run(other)
+
+
+def test_depth_error_scale_0_lifts_the_ground_truth_depth_and_1_the_model(tmp_path, data_root):
+    """model.stage3d.depth_error_scale=0 trains the 3D stage of oracle2d=[depth] bit for bit (one
+    cached 2D model; BU, whose lifting reads no depth where the ground truth is invalid); 0.5
+    trains another."""
+    common = ["model=bu", "trainer.limit_val_batches=1", "budget.stage2d.max_epochs=1",
+              "trainer.limit_train_batches=1", "budget.stage3d.max_epochs=1",
+              "budget.stage3d.limit_train_batches=2", "budget.stage3d.limit_test_batches=1",
+              f"paths.cache_dir={tmp_path}/cache"]  # fmt: skip
+    arms = {"oracle": "model.stage3d.oracle2d=[depth]", "zero": "model.stage3d.depth_error_scale=0",
+            "half": "model.stage3d.depth_error_scale=0.5"}  # fmt: skip
+    weights = {}
+    for name, override in arms.items():
+        run(tiny_config(tmp_path / name, data_root, *common, override))
+        assert_3d_stage_learned(tmp_path / name / "run")
+        state = torch.load(tmp_path / name / "run" / "model3d.ckpt", weights_only=False)
+        weights[name] = {k: v for k, v in state["state_dict"].items() if k.startswith("model.")}
+    assert weights["oracle"].keys() == weights["zero"].keys()
+    for key, value in weights["oracle"].items():
+        assert torch.equal(value, weights["zero"][key]), key
+    assert any(not torch.equal(v, weights["half"][k]) for k, v in weights["oracle"].items())

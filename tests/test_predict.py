@@ -168,7 +168,7 @@ def test_bad_inputs_fail_clearly_before_writing(trained, tmp_path):
     with pytest.raises(CheckpointError, match="trained with grouping='centers2d'"):
         predict(config("predict", trained, ckpt, f"input={photo}", "intrinsics=front3d",
                        "model=bu_3d", *common))  # fmt: skip
-    with pytest.raises(CheckpointError, match="oracle2d=true.*input=data"):
+    with pytest.raises(CheckpointError, match="oracle2d or depth_error_scale.*input=data"):
         predict(config("predict", trained, ckpt, f"input={photo}", "intrinsics=front3d",
                        f"out={out}"))  # fmt: skip
     with pytest.raises(InputError, match="nope: no such file or folder"):

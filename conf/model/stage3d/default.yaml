@@ -45,6 +45,9 @@ grouping: centers2d
 # Lift the ground-truth 2D targets instead of the 2D model's predictions: the 3D stage's upper
 # bound (docs/results.md).
 oracle2d: false
+# Share of the 2D model's depth error kept where the ground truth is valid (1 = the model, 0 =
+# the ground-truth depth): how good the trained depth has to be (+sweep=depth_error).
+depth_error_scale: 1.0
 # GiB of host memory for the frozen 2D model's outputs on the training frames, computed in the
 # first 3D epoch and reused by the later ones (buol.lit.memo2d; the same outputs, so the same
 # training); 0 recomputes them every epoch. The synthetic benchmark's 1000 frames take 1.2 GiB.

@@ -28,7 +28,7 @@ from buol.models.grouping3d import scaled_min_segment_voxels
 from buol.models.grouping3d_merge import panoptic_from_outputs
 from buol.models.instance_channels import instance_channel_targets
 from buol.models.oracle2d import KEYS as ORACLE_KEYS
-from buol.models.oracle2d import oracle_keys, with_ground_truth
+from buol.models.oracle2d import oracle_keys, scale_depth_error, with_ground_truth
 
 Grouping = Literal["centers2d", "centers3d", "channels"]
 GROUPINGS: tuple[str, ...] = ("centers2d", "centers3d", "channels")
@@ -53,6 +53,9 @@ class Stage3D(L.LightningModule):
         oracle2d: lift the ground-truth 2D targets instead of the 2D model's predictions
             (``buol.models.oracle2d``): the 3D stage's upper bound, a diagnostic. A list of
             2D outputs (e.g. ``["depth", "occupancy2d"]``) replaces only those.
+        depth_error_scale: the share of the 2D model's depth error kept where the ground truth
+            is valid (``buol.models.oracle2d.scale_depth_error``): 1 = the model (default), 0 =
+            the ground-truth depth; a diagnostic of how good the trained depth has to be.
         model2d_config: filled in automatically; stored so the checkpoint is self-contained.
         trust_checkpoint: load ``model2d_checkpoint`` even when it needs more than
             weights-only unpickling (``buol.safe_load``); only for a file the user trusts.
@@ -76,6 +79,7 @@ class Stage3D(L.LightningModule):
         num_samples: int = 4,
         model2d_config: dict | None = None,
         oracle2d: bool | Sequence[str] = False,
+        depth_error_scale: float = 1.0,
         trust_checkpoint: bool = False,
         outputs2d_memory_gb: float = 0.0,
         **_: Any,
@@ -108,6 +112,9 @@ class Stage3D(L.LightningModule):
         self.val_loss, self.test_loss = MeanMetric(), MeanMetric()
         self.num_samples = num_samples
         self.oracle2d = oracle_keys(oracle2d)  # () for none, ORACLE_KEYS for all
+        if not 0.0 <= depth_error_scale <= 1.0:
+            raise ValueError(f"depth_error_scale must be in [0, 1], got {depth_error_scale}")
+        self.depth_error_scale = float(depth_error_scale)
         self._samples: list = []
         self.memo2d = Outputs2DMemo(int(outputs2d_memory_gb * 2**30))
         # (G, 3G, 3) uint8 input | predicted | GT front views of the first test frame, and its name
@@ -118,6 +125,11 @@ class Stage3D(L.LightningModule):
         super().train(mode)
         self.model2d.eval()  # frozen: BatchNorm statistics must not move
         return self
+
+    @property
+    def reads_ground_truth(self) -> bool:
+        """Whether the lifted 2D outputs use the batch's ground truth (the diagnostics)."""
+        return bool(self.oracle2d) or self.depth_error_scale != 1.0
 
     @property
     def needs_panoptic2d(self) -> bool:
@@ -148,12 +160,18 @@ class Stage3D(L.LightningModule):
         """The frozen 2D model's outputs on (B, 3, H, W) ``image``, with those that
         ``oracle2d`` names taken from ``batch``'s ground truth instead. With the B training
         ``frames`` named, the model's outputs come from (and go to) ``self.memo2d``."""
-        if not self.oracle2d:
+        if not self.reads_ground_truth:
             return self.memo2d.outputs(frames, image, self.model2d)
         if batch is None:
-            raise ValueError("oracle2d lifts ground-truth 2D: it needs the dataset batch")
+            raise ValueError("oracle2d and depth_error_scale read ground-truth 2D: they need "
+                             "the dataset batch")  # fmt: skip
         full = set(self.oracle2d) == set(ORACLE_KEYS)
         predicted = None if full else self.memo2d.outputs(frames, image, self.model2d)
+        if predicted is not None and self.depth_error_scale != 1.0:
+            depth = scale_depth_error(predicted["depth"], batch["depth"], self.depth_error_scale)
+            predicted = {**predicted, "depth": depth}
+        if not self.oracle2d:
+            return predicted
         return with_ground_truth(predicted, batch, self.oracle2d, num_classes=NUM_LOGITS)
 
     def model_step(

@@ -4,12 +4,15 @@ Feeding these to the lifting instead of the frozen 2D model's predictions measur
 PRQ the 3D stage loses to 2D errors (``model.stage3d.oracle2d=true``). Replacing only some
 outputs (``model.stage3d.oracle2d=[depth,occupancy2d]``: the geometry from ground truth, the
 semantics and centers from the 2D model) says which 2D error costs the PRQ.
+``scale_depth_error`` shrinks the 2D model's depth error instead of removing it: how good the
+trained depth has to be (``model.stage3d.depth_error_scale``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor
 
@@ -76,3 +79,25 @@ def with_ground_truth(
             raise ValueError(f"oracle2d={list(keys)} replaces only some 2D outputs: give them")
         return oracle
     return {**predicted, **{k: oracle[k] for k in keys}}
+
+
+def scale_depth_error(predicted: Tensor, target: Tensor, scale: float) -> Tensor:
+    """The predicted depth with its error scaled: ``target + scale * (predicted - target)``.
+
+    Args:
+        predicted: (B, 1, h, w) metres, the 2D model's depth.
+        target: (B, h, w) metres, the ground truth; 0 = invalid, where ``predicted`` is kept.
+        scale: the share of the error kept, in [0, 1]: 1 is the model, 0 the ground truth.
+
+    Returns:
+        (B, 1, h, w) float32 metres, the same pixelwise error structure at ``scale`` its size.
+    """
+    if not 0.0 <= scale <= 1.0:
+        raise ValueError(f"depth_error_scale must be in [0, 1], got {scale}")
+    if predicted.shape != (target.shape[0], 1, *target.shape[1:]):
+        raise ValueError(
+            f"predicted depth {tuple(predicted.shape)} does not match the target "
+            f"{tuple(target.shape)} as (B, 1, h, w) against (B, h, w)"
+        )
+    gt = target.to(predicted.dtype).unsqueeze(1)
+    return torch.where(gt > 0, gt + scale * (predicted - gt), predicted)

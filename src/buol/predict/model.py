@@ -100,10 +100,10 @@ def infer(module, image: Tensor, intrinsic: Tensor, batch: dict | None = None) -
         (G, G, G) float32 TDF in voxels (``Stage3D.predict_panoptic``); ``pan2d``: per frame
         ``Panoptic2D``; ``depth``: (B, h, w) float metres.
     """
-    if module.oracle2d and batch is None:
+    if module.reads_ground_truth and batch is None:
         raise CheckpointError(
-            "this checkpoint lifts ground-truth 2D (model.stage3d."
-            "oracle2d=true): it predicts dataset frames only (input=data)"
+            "this checkpoint lifts ground-truth 2D (model.stage3d.oracle2d or "
+            "depth_error_scale, diagnostics): it predicts dataset frames only (input=data)"
         )
     out2d = module.outputs2d(image, batch)
     pan2d = module._panoptic2d(out2d)  # also for grouping=centers3d: the preview shows it

@@ -47,10 +47,10 @@ def predict(cfg: DictConfig) -> list[tuple[str, str]]:
     if clashes:
         raise InputError(f"input={cfg.input}: several files share the names {clashes}")
     module = load_stage3d(_ckpt(cfg), cfg).to(cfg.device)
-    if module.oracle2d:
+    if module.reads_ground_truth:
         raise CheckpointError(
-            f"ckpt_path={_ckpt(cfg)} lifts ground-truth 2D (model.stage3d.oracle2d="
-            "true, a diagnostic): it predicts dataset frames only (input=data)"
+            f"ckpt_path={_ckpt(cfg)} lifts ground-truth 2D (model.stage3d.oracle2d or "
+            "depth_error_scale, diagnostics): it predicts dataset frames only (input=data)"
         )
     return _predict_images(cfg, module, files, out)
 

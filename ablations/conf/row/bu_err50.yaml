@@ -1,0 +1,9 @@
+# @package _global_
+# Depth diagnostic row "bu_err50": the row bu lifting the trained depth with 50 % of its error
+# (model.stage3d.depth_error_scale, +sweep=depth_error).
+defaults:
+  - bu
+model:
+  stage3d:
+    depth_error_scale: 0.5
+row_name: bu_err50
