@@ -26,10 +26,17 @@ ROWS = {
     # The paper's x10 depth terms in the 2D loss (ablations/conf/sweep/depth.yaml; a probe).
     "bu_depth10": {"label": "BU, x10 depth", "lifted": "Semantics", "assignment": "category"},
     "buol_depth10": {"label": "BUOL, x10 depth", "lifted": "Semantics", "assignment": "category"},
+    # The trained depth with a share of its error (ablations/conf/sweep/depth_error.yaml;
+    # not in the paper): how good the depth has to be.
+    **{f"{v}_err{e}": {"label": f"{label}, {e} % of the depth error", "lifted": "Semantics",
+                       "assignment": "category"}
+       for e in (80, 50, 0) for v, label in (("bu", "BU"), ("buol", "BUOL"))},
 }
 PRIOR_ROWS = ("bu_gt2d", "bu_gt2d_noprior", "buol_gt2d", "buol_gt2d_noprior")
 GEOMETRY_ROWS = ("bu_3d", "bu", "buol", "bu_3d_gtgeom", "bu_gtgeom", "buol_gtgeom")
 DEPTH_ROWS = ("bu", "buol", "bu_depth10", "buol_depth10")
+DEPTH_ERROR_ROWS = ("bu", "buol", "bu_err80", "buol_err80", "bu_err50", "buol_err50", "bu_err0",
+                    "buol_err0")
 VARIANT_ROWS = ("td_pd_random", "bu_3d", "bu", "buol")  # Table 4
 ASSIGNMENT_ROWS = ("td_pd_random", "td_pd_category", "bu")  # Table 5
 
@@ -105,6 +112,13 @@ DEPTH_ORDERINGS = (
     ("bu_depth10", "bu", "the x10 depth terms help BU"),
     ("buol_depth10", "buol", "the x10 depth terms help BUOL"),
 )
+# Paired comparisons of the depth-error rows.
+DEPTH_ERROR_ORDERINGS = (
+    *((f"buol_err{e}", f"bu_err{e}", f"BUOL > BU at {e} % of the depth error")
+      for e in (80, 50, 0)),
+    ("bu_err80", "bu", "80 % of the depth error helps BU"),
+    ("buol_err80", "buol", "80 % of the depth error helps BUOL"),
+)
 # Sections of the report beside the paper's tables: (title, rows, comparisons); one is shown
 # when a run of one of its own rows (those not in the paper) is there.
 DIAGNOSTICS = (
@@ -113,4 +127,6 @@ DIAGNOSTICS = (
      GEOMETRY_ORDERINGS),
     ("The paper's x10 depth terms in the 2D loss (a probe, not in the paper)", DEPTH_ROWS,
      DEPTH_ORDERINGS),
+    ("The trained depth with a share of its error (not in the paper)", DEPTH_ERROR_ROWS,
+     DEPTH_ERROR_ORDERINGS),
 )
