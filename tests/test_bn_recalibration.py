@@ -86,7 +86,12 @@ def test_the_2d_stage_ends_with_statistics_of_its_final_weights(tmp_path, data_r
     size = cfg.data.batch_size
     batches = [torch.stack([dataset[int(i)]["image"] for i in order[s : s + size]])
                for s in (0, size)]  # fmt: skip
-    assert recalibrate_batchnorm(off, batches) == 2
+    # Under the run's precision, as the 2D stage recalibrates inside the precision plugin's
+    # forward context (bf16-mixed on a CPU with native bfloat16: buol.precision).
+    precision = str(cfg.trainer.precision)
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16-mixed")
+    with autocast:
+        assert recalibrate_batchnorm(off, batches) == 2
     layer = batchnorm_layers(on)[0]
     assert not torch.equal(layer.running_mean, batchnorm_layers(load_model2d(
         tmp_path / "off" / "run" / "model2d.ckpt")[0])[0].running_mean)  # fmt: skip

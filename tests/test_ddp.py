@@ -164,6 +164,7 @@ def _validate(cfg, stage: str, weights: Path) -> float:
     else:
         module = load_stage3d(weights, cfg)
     trainer = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
-                        enable_checkpointing=False, enable_model_summary=False)  # fmt: skip
+                        enable_checkpointing=False, enable_model_summary=False,
+                        precision=cfg.trainer.precision)  # the run's: bf16-mixed on native bf16
     trainer.validate(module, datamodule=datamodule, verbose=False)
     return float(trainer.callback_metrics["val/loss"])

@@ -99,5 +99,7 @@ def scale_depth_error(predicted: Tensor, target: Tensor, scale: float) -> Tensor
             f"predicted depth {tuple(predicted.shape)} does not match the target "
             f"{tuple(target.shape)} as (B, 1, h, w) against (B, h, w)"
         )
-    gt = target.to(predicted.dtype).unsqueeze(1)
+    # float32 like oracle_outputs: under bf16 autocast the prediction is bfloat16, and rounding
+    # the ground truth to it would make scale 0 differ from oracle2d=[depth].
+    predicted, gt = predicted.float(), target.float().unsqueeze(1)
     return torch.where(gt > 0, gt + scale * (predicted - gt), predicted)
