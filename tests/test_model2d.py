@@ -378,6 +378,11 @@ def test_scale_depth_error_matches_a_naive_loop_and_keeps_invalid_pixels() -> No
     valid = target.unsqueeze(1) > 0
     error = (scale_depth_error(predicted, target, 0.3) - target.unsqueeze(1))[valid].abs()
     torch.testing.assert_close(error, 0.3 * (predicted - target.unsqueeze(1))[valid].abs())
+    # A bfloat16 prediction (bf16 autocast): float32 out, the exact ground truth at scale 0
+    # (as oracle2d=[depth] lifts it), not the ground truth rounded to bfloat16.
+    exact = scale_depth_error(predicted.bfloat16(), target, 0.0)
+    assert exact.dtype == torch.float32
+    assert torch.equal(exact[valid], target.unsqueeze(1)[valid])
     with pytest.raises(ValueError, match=r"in \[0, 1\], got 1.5"):
         scale_depth_error(predicted, target, 1.5)
     with pytest.raises(ValueError, match=r"predicted depth \(2, 1, 3, 4\) does not match"):
@@ -413,6 +418,22 @@ def test_depth_bias_init_sets_the_start_depth() -> None:
     assert torch.all(bias == 2.6)
     default = Model2D(image_size=(32, 24), num_planes=4).depth.heads["depth"][-1].bias
     assert not torch.allclose(default, torch.full_like(default, 2.6))
+
+
+def test_depth_log_predicts_the_exponential_of_the_head_and_starts_at_the_bias() -> None:
+    torch.manual_seed(0)
+    model = Model2D(image_size=(32, 24), num_planes=4, depth_bias_init=2.6, depth_log=True)
+    assert torch.allclose(model.depth.heads["depth"][-1].bias, torch.tensor(math.log(2.6)))
+    image = torch.rand(2, 3, 24, 32)
+    model.eval()
+    with torch.no_grad():
+        got = model(image)["depth"]
+        x = image.contiguous(memory_format=model.layout)
+        raw = model.depth(model.backbone((x - model.mean) / model.std), model.output_size)
+    assert torch.allclose(got, raw["depth"].clamp(max=6.0).exp())
+    assert bool((got > 0).all())
+    with pytest.raises(ValueError, match="depth_bias_init"):
+        Model2D(image_size=(32, 24), num_planes=4, depth_bias_init=0.0, depth_log=True)
 
 
 def test_depth_robust_false_is_the_plain_l1_and_its_gradient_does_not_fade() -> None:

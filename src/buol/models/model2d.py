@@ -7,6 +7,7 @@ stride 4 and are upsampled x2 (offsets x2, since they are in pixels), the depth 
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import torch
@@ -66,6 +67,9 @@ class Model2D(nn.Module):
         channels_last: run the convolutions in NHWC layout (a training step is ~1.5x faster on
             CPU, ``benchmarks/model2d.py``); outputs are in the default layout either way.
         depth_bias_init: start value (metres) of the depth head's bias; None = PyTorch's.
+        depth_log: the depth head predicts log metres and ``depth`` is its exponential (the
+            bias then starts at log ``depth_bias_init``); False: metres, as Hu et al. and BUOL.
+            In log space one wrong scale per frame is one additive offset over the frame.
     """
 
     def __init__(
@@ -91,6 +95,7 @@ class Model2D(nn.Module):
         depth_mff_project: int | None = 8,
         channels_last: bool = True,
         depth_bias_init: float | None = None,
+        depth_log: bool = False,
     ) -> None:
         super().__init__()
         width, height = image_size
@@ -125,10 +130,16 @@ class Model2D(nn.Module):
             head_channels=depth_head,
             mff_project=depth_mff_project,
         )
+        self.depth_log = bool(depth_log)
         if depth_bias_init is not None:
+            if depth_bias_init <= 0 and self.depth_log:
+                raise ValueError(
+                    f"depth_bias_init must be > 0 with depth_log, got {depth_bias_init}"
+                )
             # The head starts at a typical depth instead of 0 m, so that the first steps learn
             # the scene rather than the offset (PyTorch's default initialisation otherwise).
-            nn.init.constant_(self.depth.heads["depth"][-1].bias, float(depth_bias_init))
+            start = math.log(depth_bias_init) if self.depth_log else float(depth_bias_init)
+            nn.init.constant_(self.depth.heads["depth"][-1].bias, start)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), False)
         self.layout = torch.channels_last if channels_last else torch.contiguous_format
@@ -170,4 +181,7 @@ class Model2D(nn.Module):
             # Offsets are pixel displacements: they grow with the resolution.
             outputs[name] = x * scale if name == "offset2d" else x
         outputs |= self.depth(features, size)
+        if self.depth_log:
+            # Clamped so that an early wild step cannot overflow (e^6 = 403 m).
+            outputs["depth"] = outputs["depth"].clamp(max=6.0).exp()
         return {name: x.contiguous() for name, x in outputs.items()}
