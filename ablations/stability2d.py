@@ -80,9 +80,16 @@ def read_run(folder: Path, things: tuple[str, ...]) -> Run2D:
 
 
 def find_runs(roots: list[Path], things: tuple[str, ...]) -> list[Run2D]:
-    """Every 2D run under ``roots`` (folders holding ``csv_2d``), by precision then seed."""
+    """Every 2D run under ``roots`` (folders holding ``csv_2d``) that has validated an epoch,
+    by precision then seed; a run still in its first epoch (no log or no validation row yet)
+    is left out with a line on stderr, so that a sweep in progress can be tabulated."""
     folders = sorted({p.parent for r in roots for p in r.rglob("csv_2d")})
-    runs = [read_run(f, things) for f in folders]
+    runs = []
+    for folder in folders:
+        try:
+            runs.append(read_run(folder, things))
+        except (FileNotFoundError, ValueError) as err:
+            print(f"left out (no validated epoch yet?): {err}", file=sys.stderr)
     return sorted(runs, key=lambda r: (r.precision, r.seed, str(r.folder)))
 
 

@@ -91,3 +91,13 @@ def test_train_runs_the_ablation_2d_stage_per_seed_and_precision(tmp_path, monke
     assert all(t.done_file == "model2d.ckpt" for t in seen["tasks"]) and seen["jobs"] == 2
     monkeypatch.delenv("BUOL_ROOT")  # without it: the repository's outputs/
     assert stability2d.train(["0"], ["32-true"], 1, []).parent.parent.parent == tmp_path / "repo"
+
+
+def test_runs_still_in_their_first_epoch_are_left_out(tmp_path, capsys):
+    _run(tmp_path / "done", 0, "32-true", {1: (40.0, 0.8)})
+    (tmp_path / "started" / "csv_2d" / "version_0").mkdir(parents=True)  # no metrics.csv yet
+    _run(tmp_path / "training", 1, "32-true", {})  # header and no validation row
+    runs = stability2d.find_runs([tmp_path], THINGS)
+    assert [r.folder.name for r in runs] == ["done"]
+    err = capsys.readouterr().err
+    assert "started" in err and "training" in err
