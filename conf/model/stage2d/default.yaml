@@ -21,11 +21,6 @@ model:
   # error 0.434 / 0.523 / 0.453 -> 0.407 / 0.409 / 0.385 m, thing mIoU 79.8 / 81.7 / 82.0 ->
   # 81.2 / 83.9 / 83.5 % (docs/depth2d.md).
   depth_bias_init: 2.6
-  # true: the depth head predicts log metres (depth = exp(head)), so one wrong scale per frame,
-  # a third of the trained depth's error, is one additive offset; false: metres, as Hu et al.
-  # and BUOL. Measured, seed 0 at 6 epochs: val depth 0.363 -> 0.351 m, thing mIoU 87.1 ->
-  # 88.2 %, the per-frame scale no better (docs/depth2d.md); one seed, not adopted.
-  depth_log: false
 loss:
   _target_: buol.models.losses2d.Loss2D
   # Official weights (configs/front.yaml of chtsy/buol) except depth / gradient / normal, 10 there:
