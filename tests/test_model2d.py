@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 import torchvision
+from torch import nn
 
 from buol.models import Loss2D, Model2D
 from buol.models.losses2d import depth_gradients
@@ -434,6 +435,29 @@ def test_depth_log_predicts_the_exponential_of_the_head_and_starts_at_the_bias()
     assert bool((got > 0).all())
     with pytest.raises(ValueError, match="depth_bias_init"):
         Model2D(image_size=(32, 24), num_planes=4, depth_bias_init=0.0, depth_log=True)
+
+
+def test_depth_global_scale_starts_as_the_identity_and_scales_each_frame_by_its_factor() -> None:
+    torch.manual_seed(0)
+    kwargs = dict(image_size=(32, 24), num_planes=4, depth_bias_init=2.6)
+    plain = Model2D(**kwargs).eval()
+    torch.manual_seed(0)
+    scaled = Model2D(**kwargs, depth_global_scale=8).eval()
+    scaled.load_state_dict(plain.state_dict(), strict=False)
+    image = torch.rand(3, 3, 24, 32)
+    with torch.no_grad():
+        assert torch.equal(scaled(image)["depth"], plain(image)["depth"])  # last layer zero
+        nn.init.normal_(scaled.depth_scale[-1].weight)
+        got = scaled(image)["depth"]
+        x = image.contiguous(memory_format=scaled.layout)
+        res5 = scaled.backbone((x - scaled.mean) / scaled.std)[3]
+        for i in range(3):  # naive: one factor per frame from that frame's mean res5
+            hidden = torch.relu(scaled.depth_scale[2](res5[i].mean(dim=(1, 2))))
+            factor = scaled.depth_scale[4](hidden).clamp(-2, 2).exp()
+            assert torch.allclose(got[i], plain(image[i : i + 1])["depth"][0] * factor, rtol=1e-5)
+    loss = scaled(image)["depth"].mean()
+    loss.backward()
+    assert scaled.depth_scale[-1].weight.grad.abs().sum() > 0
 
 
 def test_depth_robust_false_is_the_plain_l1_and_its_gradient_does_not_fade() -> None:

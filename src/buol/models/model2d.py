@@ -70,6 +70,10 @@ class Model2D(nn.Module):
         depth_log: the depth head predicts log metres and ``depth`` is its exponential (the
             bias then starts at log ``depth_bias_init``); False: metres, as Hu et al. and BUOL.
             In log space one wrong scale per frame is one additive offset over the frame.
+        depth_global_scale: hidden width of a per-frame depth scale predicted from the globally
+            pooled res5 (pool, linear, ReLU, linear to one log-scale, the last layer zero so that
+            it starts as the identity; depth x exp(s), s clamped to +-2). None: off, as Hu et al.
+            and BUOL. Aimed at the one wrong scale per frame that follows the view's depth.
     """
 
     def __init__(
@@ -96,6 +100,7 @@ class Model2D(nn.Module):
         channels_last: bool = True,
         depth_bias_init: float | None = None,
         depth_log: bool = False,
+        depth_global_scale: int | None = None,
     ) -> None:
         super().__init__()
         width, height = image_size
@@ -140,6 +145,17 @@ class Model2D(nn.Module):
             # the scene rather than the offset (PyTorch's default initialisation otherwise).
             start = math.log(depth_bias_init) if self.depth_log else float(depth_bias_init)
             nn.init.constant_(self.depth.heads["depth"][-1].bias, start)
+        self.depth_scale = None
+        if depth_global_scale is not None:
+            self.depth_scale = nn.Sequential(
+                nn.AdaptiveAvgPool2d(1),
+                nn.Flatten(),
+                nn.Linear(channels[3], int(depth_global_scale)),
+                nn.ReLU(inplace=True),
+                nn.Linear(int(depth_global_scale), 1),
+            )
+            nn.init.zeros_(self.depth_scale[-1].weight)
+            nn.init.zeros_(self.depth_scale[-1].bias)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), False)
         self.layout = torch.channels_last if channels_last else torch.contiguous_format
@@ -184,4 +200,7 @@ class Model2D(nn.Module):
         if self.depth_log:
             # Clamped so that an early wild step cannot overflow (e^6 = 403 m).
             outputs["depth"] = outputs["depth"].clamp(max=6.0).exp()
+        if self.depth_scale is not None:
+            log_scale = self.depth_scale(features[3]).clamp(-2.0, 2.0)  # (B, 1)
+            outputs["depth"] = outputs["depth"] * log_scale.exp()[:, :, None, None]
         return {name: x.contiguous() for name, x in outputs.items()}
