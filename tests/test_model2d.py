@@ -437,6 +437,31 @@ def test_depth_log_predicts_the_exponential_of_the_head_and_starts_at_the_bias()
         Model2D(image_size=(32, 24), num_planes=4, depth_bias_init=0.0, depth_log=True)
 
 
+def test_depth_si_is_the_per_frame_variance_of_the_log_ratio_and_ignores_a_frame_scale() -> None:
+    b, h, w = 2, 4, 5
+    batch = _random_batch(b, h, w, 3)
+    zero = dict(semantic=0, center=0, offset=0, depth=0, gradient=0, normal=0, occupancy=0)
+    loss = Loss2D(**zero, depth_si=2.0)
+    gt = batch["depth"].unsqueeze(1)
+    pred = gt.clamp_min(0.5) * (1 + 0.3 * torch.rand(b, 1, h, w))
+    got = loss({"depth": pred}, batch)
+    assert set(got) == {"loss_depth_si"}
+    frames = []  # naive: per frame, mean of squared logs minus the squared mean log
+    for i in range(b):
+        logs = [
+            math.log(pred[i, 0, y, x].item() / batch["depth"][i, y, x].item())
+            for y in range(h)
+            for x in range(w)
+            if batch["depth"][i, y, x] > 0
+        ]
+        mean = sum(logs) / len(logs)
+        frames.append(sum(v * v for v in logs) / len(logs) - mean * mean)
+    assert got["loss_depth_si"].item() == pytest.approx(2.0 * sum(frames) / b, rel=1e-4)
+    # One scale per frame costs nothing: the term leaves it free.
+    scaled = gt.clamp_min(0.01) * torch.tensor([1.5, 0.6]).view(2, 1, 1, 1)
+    assert loss({"depth": scaled}, batch)["loss_depth_si"].item() == pytest.approx(0, abs=1e-6)
+
+
 def test_depth_global_scale_starts_as_the_identity_and_scales_each_frame_by_its_factor() -> None:
     torch.manual_seed(0)
     kwargs = dict(image_size=(32, 24), num_planes=4, depth_bias_init=2.6)

@@ -32,14 +32,15 @@ def _depth_error(pred: Tensor, target: Tensor, robust: bool = True) -> Tensor:
     return torch.log(error + 0.5) + LOG2 if robust else error
 
 
-def _frame_log_scale(pred: Tensor, gt: Tensor, valid: Tensor) -> Tensor:
-    """(B,) mean of log(pred / gt) over each frame's valid pixels (0 for a frame without).
+def _frame_log_scale(pred: Tensor, gt: Tensor, valid: Tensor, power: int = 1) -> Tensor:
+    """(B,) mean of log(pred / gt) ** power over each frame's valid pixels (0 for a frame
+    without).
 
     Predictions below 1 cm are clamped (the head is unconstrained; log needs > 0).
     """
     log_ratio = torch.log(pred.clamp_min(0.01)) - torch.log(gt.clamp_min(0.01))
     count = valid.flatten(1).sum(1).clamp_min(1.0)
-    return (log_ratio * valid).flatten(1).sum(1) / count
+    return (log_ratio**power * valid).flatten(1).sum(1) / count
 
 
 def depth_gradients(depth: Tensor) -> tuple[Tensor, Tensor]:
@@ -86,13 +87,17 @@ class Loss2D(nn.Module):
     - ``loss_normal``: mean of |1 - cos(n, n*)|, n = (-dx, -dy, 1), on the same pixels.
     - ``loss_depth_scale``: the squared mean of log(d / d*) over each frame's valid pixels,
       averaged over frames: one wrong scale per frame (not in BUOL; off by default).
+    - ``loss_depth_si``: Eigen et al.'s scale-invariant error, per frame the variance of
+      log(d / d*) over its valid pixels, averaged over frames: the shape with the per-frame
+      scale left free (not in BUOL; off by default).
     - ``loss_occupancy2d``: BCE with logits summed over ``occupancy2d_weight``, divided by the
       number of valid-depth pixels.
 
     A term with weight 0 is not computed and not returned.
 
     Args:
-        semantic, center, offset, depth, gradient, normal, depth_scale, occupancy: term weights.
+        semantic, center, offset, depth, gradient, normal, depth_scale, depth_si, occupancy: term
+            weights.
         ignore_index: semantic label without loss.
         semantic_top_k: fraction of pixels kept by hard-pixel mining; 1 = off (official).
         depth_robust: Hu et al.'s log error in the depth and gradient terms (official); False
@@ -109,6 +114,7 @@ class Loss2D(nn.Module):
         gradient: float = 10.0,
         normal: float = 10.0,
         depth_scale: float = 0.0,
+        depth_si: float = 0.0,
         occupancy: float = 0.1,
         ignore_index: int = 255,
         semantic_top_k: float = 1.0,
@@ -126,6 +132,7 @@ class Loss2D(nn.Module):
             "gradient": gradient,
             "normal": normal,
             "depth_scale": depth_scale,
+            "depth_si": depth_si,
             "occupancy2d": occupancy,
         }
         if any(w < 0 for w in self.weights.values()):
@@ -165,7 +172,7 @@ class Loss2D(nn.Module):
             weight = _check(batch, "offset_weight2d", (b, h, w), "batch").unsqueeze(1)
             # Summed over (dy, dx), divided by the number of weighted pixels (Panoptic-DeepLab).
             losses["offset2d"] = _weighted_mean((pred - target).abs(), weight, weight.sum())
-        if {"depth", "gradient", "normal", "depth_scale", "occupancy2d"} & set(terms):
+        if {"depth", "gradient", "normal", "depth_scale", "depth_si", "occupancy2d"} & set(terms):
             losses.update(self._depth_terms(outputs, batch, terms, b, h, w))
         return {f"loss_{k}": v * self.weights[k] for k, v in losses.items()}
 
@@ -202,13 +209,16 @@ class Loss2D(nn.Module):
             mask = _check(batch, "occupancy2d_weight", (b, m, h, w), "batch")
             bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
             losses["occupancy2d"] = _weighted_mean(bce, mask, valid.sum())
-        if not {"depth", "gradient", "normal", "depth_scale"} & set(terms):
+        if not {"depth", "gradient", "normal", "depth_scale", "depth_si"} & set(terms):
             return losses
         pred = _check(outputs, "depth", (b, 1, h, w), "outputs")
         if "depth" in terms:
             losses["depth"] = _weighted_mean(_depth_error(pred, gt, self.depth_robust), valid)
         if "depth_scale" in terms:
             losses["depth_scale"] = _frame_log_scale(pred, gt, valid).square().mean()
+        if "depth_si" in terms:
+            mean = _frame_log_scale(pred, gt, valid)
+            losses["depth_si"] = (_frame_log_scale(pred, gt, valid, 2) - mean.square()).mean()
         if not {"gradient", "normal"} & set(terms):
             return losses
         # Derivatives are only trusted where the whole 3x3 Sobel window has valid depth.
