@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import statistics
 
 import torch
 from test_pipeline import TINY, data_root, tiny_config  # noqa: F401 - data_root: a fixture
@@ -27,17 +28,24 @@ def test_sums_match_a_naive_loop():
     batches = [_batch(0), _batch(1)]
     for batch in batches:
         acc.update(*batch)
-    category = torch.zeros(3, NUM_LOGITS, dtype=torch.float64)
-    depth_bin = torch.zeros(3, BINS, dtype=torch.float64)
+    category = torch.zeros(4, NUM_LOGITS, dtype=torch.float64)
+    depth_bin = torch.zeros(4, BINS, dtype=torch.float64)
     for pred, gt, semantic in batches:
+        ratios = [  # naive per-frame median of gt / pred over the valid pixels
+            statistics.median_low([float(g / p) for p, g in zip(pf.flatten(), gf.flatten()) if g])
+            for pf, gf in zip(pred, gt)
+        ]
         for idx in torch.cartesian_prod(*(torch.arange(n) for n in gt.shape)).tolist():
             d, g, c = float(pred[tuple(idx)]), float(gt[tuple(idx)]), int(semantic[tuple(idx)])
             if g <= 0:
                 continue
+            scaled = abs(d * ratios[idx[0]] - g)
             for table, i in ((category, c), (depth_bin, min(int(g), BINS - 1))):
-                table[:, i] += torch.tensor([abs(d - g), d - g, 1.0], dtype=torch.float64)
-    torch.testing.assert_close(acc.category, category)
-    torch.testing.assert_close(acc.depth_bin, depth_bin)
+                table[:, i] += torch.tensor([abs(d - g), d - g, 1.0, scaled], dtype=torch.float64)
+    for got, want in ((acc.category, category), (acc.depth_bin, depth_bin)):
+        torch.testing.assert_close(got[:3], want[:3])
+        # The scaled prediction is computed in float32 there, in float64 here.
+        torch.testing.assert_close(got[3], want[3], rtol=1e-5, atol=1e-5)
     assert depth_bin[2, BINS - 1] > 0 and len(acc.frame_errors) == 6
     summary = acc.summary()
     assert abs(sum(r["error_share_pct"] for r in summary["categories"]) - 100) < 1e-6
@@ -52,6 +60,7 @@ def test_one_wrong_scale_per_frame_is_recovered():
     summary = acc.summary()
     assert summary["abs_m"] > 0.1
     assert summary["median_scaled_abs_m"] < 1e-6  # the whole error is the frames' scales
+    assert max(r["scaled_abs_m"] for r in summary["categories"]) < 1e-6  # in every category
     torch.testing.assert_close(torch.tensor(acc.frame_ratios), 1 / scale.flatten())
     assert summary["ratio_p05_p95"][0] < 1 < summary["ratio_p05_p95"][1]
     assert all(r["signed_m"] != 0 for r in summary["depth_bins"])

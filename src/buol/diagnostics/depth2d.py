@@ -38,17 +38,19 @@ BINS = 6  # 1 m depth bins, the last one open: [5, inf)
 class DepthBreakdown:
     """Summed depth errors over valid pixels (``gt > 0``), per category and per depth bin.
 
-    ``category`` and ``depth_bin`` rows: absolute error, signed error (pred - gt), pixel count;
+    ``category`` and ``depth_bin`` rows: absolute error, signed error (pred - gt), pixel count,
+    absolute error once each frame is scaled by its median ratio gt / pred (what is left of a
+    category's error without the one wrong scale per frame);
     per-frame lists: mean absolute error, the median ratio gt / pred, the error after that
     scaling, the mean ground-truth depth and the camera height above the ground-truth floor
     (``camera_height``; NaN without intrinsics or with too little floor).
     """
 
     category: torch.Tensor = field(
-        default_factory=lambda: torch.zeros(3, NUM_LOGITS, dtype=torch.float64)
+        default_factory=lambda: torch.zeros(4, NUM_LOGITS, dtype=torch.float64)
     )
     depth_bin: torch.Tensor = field(
-        default_factory=lambda: torch.zeros(3, BINS, dtype=torch.float64)
+        default_factory=lambda: torch.zeros(4, BINS, dtype=torch.float64)
     )
     batch_means: list[float] = field(default_factory=list)
     frame_errors: list[float] = field(default_factory=list)
@@ -64,7 +66,13 @@ class DepthBreakdown:
         valid = gt > 0
         if not valid.any():
             return
+        ratios = [
+            float((g[v] / p[v].clamp_min(1e-3)).median()) if v.any() else 1.0
+            for p, g, v in zip(pred, gt, valid)
+        ]
+        scaled = pred * torch.tensor(ratios, dtype=pred.dtype).view(-1, 1, 1)
         err = (pred - gt)[valid].double()
+        scaled_err = (scaled - gt)[valid].double().abs()
         labels = semantic[valid]
         bins = gt[valid].floor().long().clamp(0, BINS - 1)
         for table, index, size in (
@@ -74,11 +82,11 @@ class DepthBreakdown:
             table[0] += torch.bincount(index, err.abs(), minlength=size)
             table[1] += torch.bincount(index, err, minlength=size)
             table[2] += torch.bincount(index, minlength=size).double()
+            table[3] += torch.bincount(index, scaled_err, minlength=size)
         self.batch_means.append(float(err.abs().mean()))
-        for b, (p, g, v) in enumerate(zip(pred, gt, valid)):
+        for b, (p, g, v, ratio) in enumerate(zip(pred, gt, valid, ratios)):
             if not v.any():
                 continue
-            ratio = float((g[v] / p[v].clamp_min(1e-3)).median())
             self.frame_errors.append(float((p[v] - g[v]).abs().mean()))
             self.frame_ratios.append(ratio)
             self.frame_scaled_errors.append(float((p[v] * ratio - g[v]).abs().mean()))
@@ -98,6 +106,7 @@ class DepthBreakdown:
             return [{"name": labels[i], "pixels_pct": 100 * table[2, i].item() / count,
                      "abs_m": table[0, i].item() / table[2, i].item(),
                      "signed_m": table[1, i].item() / table[2, i].item(),
+                     "scaled_abs_m": table[3, i].item() / table[2, i].item(),
                      "error_share_pct": 100 * table[0, i].item() / total}
                     for i in labels if table[2, i] > 0]  # fmt: skip
 
@@ -191,10 +200,10 @@ def format_markdown(model: dict, baseline: dict) -> str:
                  for f in fit]  # fmt: skip
         lines.append(f"| log(gt / pred) against log({label}) | {cells[0]} | {cells[1]} |")
     for key, title in (("categories", "category"), ("depth_bins", "ground-truth depth")):
-        lines += ["", f"| {title} | pixels % | abs error (m) | signed (m) | share of the error % |",
-                  "|---|---|---|---|---|"]  # fmt: skip
+        lines += ["", f"| {title} | pixels % | abs error (m) | signed (m) | share of the error % "
+                  "| abs, each frame scaled (m) |", "|---|---|---|---|---|---|"]  # fmt: skip
         lines += [f"| {r['name']} | {r['pixels_pct']:.1f} | {r['abs_m']:.3f} "
-                  f"| {r['signed_m']:+.3f} | {r['error_share_pct']:.1f} |"
+                  f"| {r['signed_m']:+.3f} | {r['error_share_pct']:.1f} | {r['scaled_abs_m']:.3f} |"
                   for r in model[key]]  # fmt: skip
     return "\n".join(lines)
 
