@@ -390,6 +390,17 @@ def test_scale_depth_error_matches_a_naive_loop_and_keeps_invalid_pixels() -> No
         scale_depth_error(predicted, target[:, :2], 0.5)
 
 
+def _frame_log_ratios(pred: torch.Tensor, gt: torch.Tensor, i: int) -> list[float]:
+    """Naive: log(pred / gt) over frame i's valid pixels; pred (B, 1, h, w), gt (B, h, w)."""
+    _, h, w = gt.shape
+    return [
+        math.log(pred[i, 0, y, x].item() / gt[i, y, x].item())
+        for y in range(h)
+        for x in range(w)
+        if gt[i, y, x] > 0
+    ]
+
+
 def test_depth_scale_is_the_squared_mean_log_ratio_per_frame() -> None:
     b, h, w = 2, 4, 5
     batch = _random_batch(b, h, w, 3)
@@ -400,12 +411,7 @@ def test_depth_scale_is_the_squared_mean_log_ratio_per_frame() -> None:
     assert set(got) == {"loss_depth_scale"}
     frames = []  # naive: per frame, the mean of log(pred / gt) over the valid pixels, squared
     for i in range(b):
-        logs = [
-            math.log(pred[i, 0, y, x].item() / batch["depth"][i, y, x].item())
-            for y in range(h)
-            for x in range(w)
-            if batch["depth"][i, y, x] > 0
-        ]
+        logs = _frame_log_ratios(pred, batch["depth"], i)
         frames.append((sum(logs) / len(logs)) ** 2)
     assert got["loss_depth_scale"].item() == pytest.approx(3.0 * sum(frames) / b, rel=1e-5)
     # The exact depth costs nothing.
@@ -448,12 +454,7 @@ def test_depth_si_is_the_per_frame_variance_of_the_log_ratio_and_ignores_a_frame
     assert set(got) == {"loss_depth_si"}
     frames = []  # naive: per frame, mean of squared logs minus the squared mean log
     for i in range(b):
-        logs = [
-            math.log(pred[i, 0, y, x].item() / batch["depth"][i, y, x].item())
-            for y in range(h)
-            for x in range(w)
-            if batch["depth"][i, y, x] > 0
-        ]
+        logs = _frame_log_ratios(pred, batch["depth"], i)
         mean = sum(logs) / len(logs)
         frames.append(sum(v * v for v in logs) / len(logs) - mean * mean)
     assert got["loss_depth_si"].item() == pytest.approx(2.0 * sum(frames) / b, rel=1e-4)
