@@ -278,3 +278,19 @@ def test_matterport_experiment_has_the_official_matterport_settings():
     assert cfg.budget == paper.budget
     assert cfg.model.stage2d.model == paper.model.stage2d.model
     assert cfg.model.stage3d.model == paper.model.stage3d.model
+
+
+def test_wide_depth_si_is_the_default_2d_stage_with_only_the_depth_levers_changed():
+    default = OmegaConf.to_container(_compose().model.stage2d)
+    cfg = _compose("model/stage2d=wide_depth_si").model.stage2d
+    changed = OmegaConf.to_container(cfg)
+    levers = {"depth_decoder": [128, 64, 32, 16, 16], "depth_mff": 8, "depth_head": 16,
+              "depth_mff_project": 16}  # fmt: skip
+    assert changed["model"] == default["model"] | levers
+    assert changed["loss"] == default["loss"] | {"depth_si": 5.0}
+    assert {k: v for k, v in changed.items() if k not in ("model", "loss")} == {
+        k: v for k, v in default.items() if k not in ("model", "loss")
+    }
+    model = instantiate(cfg.model)
+    assert model.depth.up[-1].main[0][0].out_channels == 16
+    assert instantiate(cfg.loss).weights["depth_si"] == 5.0

@@ -1,0 +1,15 @@
+# The default 2D stage with the depth decoder twice as wide and Eigen et al.'s scale-invariant
+# depth term: the best depth measured at CPU scale, not yet the default (docs/depth2d.md, "The
+# combined levers"). Seed 0, bf16-mixed: val depth 0.358 -> 0.327 m at 6 epochs, 0.297 m at 10,
+# thing mIoU unchanged; 1.17x the 2D training time. The ablation's committed tables were not
+# run with it. Select with model/stage2d=wide_depth_si (a new 2D cache key).
+defaults:
+  - default
+  - _self_
+model:
+  depth_decoder: [128, 64, 32, 16, 16]
+  depth_mff: 8
+  depth_head: 16
+  depth_mff_project: 16
+loss:
+  depth_si: 5.0
