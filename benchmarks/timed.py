@@ -6,10 +6,11 @@
 On a virtual machine the hypervisor may run other guests on this machine's cores: the kernel
 counts that as *steal* time (``/proc/stat``), and a command then takes longer in wall time for
 no reason of its own (measured on the project's 2-core EPYC: 40 % of the cores' time stolen
-during one run of ``make train``). A wall time is only worth quoting with the steal share beside
-it. Every ``--interval`` seconds a line on stderr gives the share over that interval, and at the
-end the whole run's share, the wall time and the command's user + system CPU time (which steal
-does not inflate). Linux only: elsewhere the steal share is reported as unknown.
+in a 10-s sample at the start of one run of ``make train``). A wall time is only worth
+quoting with the steal share beside it. Every ``--interval`` seconds a line on stderr gives
+the share over that interval, and at the end the whole run's share, the wall time and the
+command's user + system CPU time (which steal does not inflate). Linux only: elsewhere the
+steal share is reported as unknown.
 """
 
 from __future__ import annotations

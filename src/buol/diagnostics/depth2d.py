@@ -89,7 +89,7 @@ class DepthBreakdown:
                 continue
             self.frame_errors.append(float((p[v] - g[v]).abs().mean()))
             self.frame_ratios.append(ratio)
-            self.frame_scaled_errors.append(float((p[v] * ratio - g[v]).abs().mean()))
+            self.frame_scaled_errors.append(float((scaled[b][v] - g[v]).abs().mean()))
             self.frame_depths.append(float(g[v].double().mean()))
             floor = v & (semantic[b] == FLOOR)
             height = float("nan") if intrinsic is None else camera_height(g, floor, intrinsic[b])

@@ -13,6 +13,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 LOG2 = math.log(2.0)
+# The terms computed from the predicted depth.
+DEPTH_TERMS = frozenset({"depth", "gradient", "normal", "depth_scale", "depth_si"})
 # Sobel kernel along x (columns); its transpose differentiates along y (rows).
 _SOBEL_X = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]])
 
@@ -32,15 +34,16 @@ def _depth_error(pred: Tensor, target: Tensor, robust: bool = True) -> Tensor:
     return torch.log(error + 0.5) + LOG2 if robust else error
 
 
-def _frame_log_scale(pred: Tensor, gt: Tensor, valid: Tensor, power: int = 1) -> Tensor:
-    """(B,) mean of log(pred / gt) ** power over each frame's valid pixels (0 for a frame
-    without).
+def _frame_log_moments(pred: Tensor, gt: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """(B,) means of log(pred / gt) and of its square over each frame's valid pixels (0 for a
+    frame without); pred, gt, valid (B, 1, h, w).
 
     Predictions below 1 cm are clamped (the head is unconstrained; log needs > 0).
     """
     log_ratio = torch.log(pred.clamp_min(0.01)) - torch.log(gt.clamp_min(0.01))
     count = valid.flatten(1).sum(1).clamp_min(1.0)
-    return (log_ratio**power * valid).flatten(1).sum(1) / count
+    mean = (log_ratio * valid).flatten(1).sum(1) / count
+    return mean, (log_ratio.square() * valid).flatten(1).sum(1) / count
 
 
 def depth_gradients(depth: Tensor) -> tuple[Tensor, Tensor]:
@@ -172,7 +175,7 @@ class Loss2D(nn.Module):
             weight = _check(batch, "offset_weight2d", (b, h, w), "batch").unsqueeze(1)
             # Summed over (dy, dx), divided by the number of weighted pixels (Panoptic-DeepLab).
             losses["offset2d"] = _weighted_mean((pred - target).abs(), weight, weight.sum())
-        if {"depth", "gradient", "normal", "depth_scale", "depth_si", "occupancy2d"} & set(terms):
+        if (DEPTH_TERMS | {"occupancy2d"}) & set(terms):
             losses.update(self._depth_terms(outputs, batch, terms, b, h, w))
         return {f"loss_{k}": v * self.weights[k] for k, v in losses.items()}
 
@@ -209,16 +212,17 @@ class Loss2D(nn.Module):
             mask = _check(batch, "occupancy2d_weight", (b, m, h, w), "batch")
             bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
             losses["occupancy2d"] = _weighted_mean(bce, mask, valid.sum())
-        if not {"depth", "gradient", "normal", "depth_scale", "depth_si"} & set(terms):
+        if not DEPTH_TERMS & set(terms):
             return losses
         pred = _check(outputs, "depth", (b, 1, h, w), "outputs")
         if "depth" in terms:
             losses["depth"] = _weighted_mean(_depth_error(pred, gt, self.depth_robust), valid)
-        if "depth_scale" in terms:
-            losses["depth_scale"] = _frame_log_scale(pred, gt, valid).square().mean()
-        if "depth_si" in terms:
-            mean = _frame_log_scale(pred, gt, valid)
-            losses["depth_si"] = (_frame_log_scale(pred, gt, valid, 2) - mean.square()).mean()
+        if {"depth_scale", "depth_si"} & set(terms):
+            mean, mean_square = _frame_log_moments(pred, gt, valid)
+            if "depth_scale" in terms:
+                losses["depth_scale"] = mean.square().mean()
+            if "depth_si" in terms:  # the per-frame variance
+                losses["depth_si"] = (mean_square - mean.square()).mean()
         if not {"gradient", "normal"} & set(terms):
             return losses
         # Derivatives are only trusted where the whole 3x3 Sobel window has valid depth.
