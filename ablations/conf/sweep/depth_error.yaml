@@ -3,16 +3,18 @@
 # 2D model, lifting its depth with 0 %, 50 % and 80 % of its error (d* + s (d - d*) where the
 # ground truth d* is valid; model.stage3d.depth_error_scale). Everything else is the model's,
 # the multi-plane occupancy of BUOL included: at 0 % the rows differ from the geometry sweep's
-# *_gtgeom rows by that occupancy only. 80 % of the 6-epoch models' 0.35-0.36 m is about the
-# issue's 0.30 m target. Same 2D key, data, budget and seeds as the ablation sweep, so each row
+# *_gtgeom rows by that occupancy only. Its committed results were measured on the ablation's
+# earlier 2D stage (default, 6 epochs), where 80 % of the models' 0.35-0.36 m is about the
+# 0.30 m target. Same 2D key, data, budget and seeds as the ablation sweep, so each row
 # pairs with that sweep's bu / buol of its seed.
 #   python -m ablations.run --jobs 2 +sweep=depth_error seed=0   (report in ablations/results/depth_error)
 defaults:
   - override /logger: default
+  - override /model/stage2d: wide_depth_si  # the ablation's 2D stage
 sweep_name: depth_error
 budget:
   stage2d:
-    max_epochs: 6
+    max_epochs: 10
     check_val_every_n_epoch: 1
   stage3d:
     max_epochs: 2
