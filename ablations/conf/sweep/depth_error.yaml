@@ -9,20 +9,10 @@
 # pairs with that sweep's bu / buol of its seed.
 #   python -m ablations.run --jobs 2 +sweep=depth_error seed=0   (report in ablations/results/depth_error)
 defaults:
-  - override /logger: default
-  - override /model/stage2d: wide_depth_si  # the ablation's 2D stage
+  - ablation  # its logger, 2D stage and 2D budget: one cached 2D model per seed for both
+  - _self_
 sweep_name: depth_error
-budget:
-  stage2d:
-    max_epochs: 10
-    check_val_every_n_epoch: 1
-  stage3d:
-    max_epochs: 2
-    limit_train_batches: null
-    limit_test_batches: 13
-    check_val_every_n_epoch: 1000
 hydra:
-  mode: MULTIRUN
   sweeper:
     params:
       seed: 0,1,2

@@ -2,12 +2,12 @@
 # The semantic prior's A/B: BU and BUOL on ground-truth 2D (model.stage3d.oracle2d:
 # the lifting reads the GT depth, semantics, instances and multi-plane occupancy), with and
 # without the prior, at the ablation sweep's 3D budget. The 2D model is only built, not used;
-# it comes from the same per-seed cache as the ablation (hence the ablation's 2D stage and budget
-# here, 10 epochs; 4 when its results were measured, which the ground-truth 2D leaves unchanged).
+# it comes from the same per-seed cache as the ablation (whose config this one builds on: its 2D stage
+# and budget, 10 epochs; 4 when its results were measured, which the ground-truth 2D leaves unchanged).
 #   python -m ablations.run +sweep=prior      (report in ablations/results/prior)
 defaults:
-  - override /logger: default
-  - override /model/stage2d: wide_depth_si  # the ablation's 2D stage
+  - ablation  # its logger, 2D stage and 2D budget: one cached 2D model per seed for both
+  - _self_
 sweep_name: prior
 # Its committed results were measured on the dense 3D backend (the default then).
 model:
@@ -15,16 +15,12 @@ model:
     model:
       backend: dense
 budget:
-  stage2d:
-    max_epochs: 10
-    check_val_every_n_epoch: 1  # as the ablation's (2 before: a 2D key, and a 2D model, of its own)
   stage3d:
     max_epochs: 1
     limit_train_batches: 75
     limit_test_batches: 13
     check_val_every_n_epoch: 1000
 hydra:
-  mode: MULTIRUN
   sweeper:
     params:
       seed: 0,1
