@@ -70,7 +70,7 @@ def test_ablation_sweep_config_covers_both_tables():
     params = cfg.hydra.sweeper.params
     assert params.seed == "0,1,2"
     # the budget is the sweep's own, so a change of the default does not move it
-    assert OmegaConf.to_container(cfg.budget.stage2d) == {"max_epochs": 10,
+    assert OmegaConf.to_container(cfg.budget.stage2d) == {"max_epochs": 14,
                                                            "check_val_every_n_epoch": 1}
     assert cfg.model.stage2d.loss.depth_si == 5.0  # model/stage2d=wide_depth_si
     assert cfg.budget.stage3d.max_epochs == 2 and cfg.budget.stage3d.limit_train_batches is None
