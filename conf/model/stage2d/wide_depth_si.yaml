@@ -1,7 +1,7 @@
 # The default 2D stage with the depth decoder twice as wide and Eigen et al.'s scale-invariant
 # depth term: the best depth measured at CPU scale (docs/depth2d.md, "The combined levers") and
-# the ablation sweeps' 2D stage (10 epochs there). bf16-mixed, seeds 0-2 at 6 epochs: val depth
-# 0.353-0.359 -> 0.324-0.327 m, thing mIoU -1.1 to +0.1 points; seed 0 at 10 epochs: 0.297 m.
+# the ablation sweeps' 2D stage (14 epochs there). bf16-mixed, seeds 0-2 at 6 epochs: val depth
+# 0.353-0.359 -> 0.324-0.327 m, thing mIoU -1.1 to +0.1 points; at 14 epochs 0.285-0.288 m.
 # 1.17x the 2D training time, so `make train` keeps the default. Select with
 # model/stage2d=wide_depth_si (a 2D cache key of its own).
 defaults:
