@@ -4,6 +4,7 @@ Usage:
     OMP_NUM_THREADS=2 python benchmarks/model3d.py [--variants bu buol] [--batch 8] [--steps 3]
         [--bf16]
     OMP_NUM_THREADS=2 python benchmarks/model3d.py --paper --grid 128 256 [--batch 1]
+    OMP_NUM_THREADS=1 python benchmarks/model3d.py --compare paths [--bf16] [--steps 4]
 
 Default: a 3D training step (Model3D + Loss3D forward, backward, Adam step) at the CPU default
 (64^3, ``conf`` widths) on the first test frames of the default benchmark, lifted from their
@@ -12,6 +13,12 @@ change of load on the machine hits both. Prints the median step times, the sites
 frame), the activation memory (bytes autograd saves for backward, a property of the network and
 not of the allocator) and the peak RSS; the last line is ``speedup <dense / sparse step time>``
 of the last variant.
+
+``--compare paths``: the sparse backend's two convolution paths in one training step, one
+thread (``sparse3d_conv.use_pairs`` only picks the per-offset path there): "per-offset", the
+rule of ``PAIR_MIN_ROWS`` whatever the dtype, against "im2col" everywhere. The arms alternate
+step by step on one model (learning rate 0, so both see the same weights); the last line is
+``ratio <per-offset / im2col step time>`` of the last variant.
 
 ``--paper``: the paper's widths (``PAPER_SCALE``) at 128^3 / 256^3 on a box room with BUOL's
 lifting band (``synthetic_sample``): one training forward + backward per backend (dense only
@@ -32,6 +39,7 @@ from frames3d import SavedBytes, build, lifted_batch
 from scipy import ndimage
 
 from buol.geometry import FRONT3D_INTRINSICS, scaled_grid
+from buol.models import sparse3d_conv
 from buol.models.losses3d import Loss3D
 from buol.models.model3d import FUSION_KEYS, PAPER_SCALE, Model3D
 
@@ -138,6 +146,36 @@ def default_scale(args) -> None:
     print(f"speedup {ratio:.2f}")
 
 
+def compare_paths(args) -> None:
+    if torch.get_num_threads() > sparse3d_conv.PAIR_MAX_THREADS:
+        raise SystemExit(f"--compare paths needs OMP_NUM_THREADS={sparse3d_conv.PAIR_MAX_THREADS}"
+                         f" (use_pairs never picks the per-offset path with more threads)")
+    arms = {"per-offset": (torch.float32, torch.float64, torch.bfloat16, torch.float16),
+            "im2col": ()}  # the dtypes sparse3d_conv.PAIR_DTYPES admits in each arm
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16)
+    ratio = None
+    for variant in args.variants:
+        lifted, batch, stage3d = lifted_batch(variant, args.root, args.batch)
+        torch.manual_seed(0)
+        model, loss_fn = build(stage3d, backend="sparse")
+        optimizer = torch.optim.Adam(model.parameters(), lr=0.0)
+        times = {arm: [] for arm in arms}
+        for step in range(args.steps + 1):  # step 0 warms up both
+            for arm, dtypes in arms.items():
+                sparse3d_conv.PAIR_DTYPES = dtypes
+                start = time.perf_counter()
+                train_step(model, loss_fn, optimizer, lifted, batch, autocast)
+                if step:
+                    times[arm].append(time.perf_counter() - start)
+        med = {arm: statistics.median(t) for arm, t in times.items()}
+        ratio = med["per-offset"] / med["im2col"]
+        print(f"{variant}: {args.batch} test frames, bf16 {args.bf16}, one thread, load average "
+              f"{os.getloadavg()[0]:.1f}: " + ", ".join(
+                  f"{arm} {med[arm]:.3f} s per step ({[round(t, 2) for t in times[arm]]})"
+                  for arm in arms) + f"; per-offset / im2col {ratio:.2f}")
+    print(f"ratio {ratio:.2f}")
+
+
 def paper_scale(args) -> None:
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16)
     for grid in args.grid:
@@ -181,10 +219,17 @@ def main() -> None:
     parser.add_argument("--paper", action="store_true", help="paper widths at --grid")
     parser.add_argument("--grid", type=int, nargs="+", default=[128, 256])
     parser.add_argument("--dense-256", action="store_true", help="also run dense at 256^3")
+    parser.add_argument("--compare", choices=["backends", "paths"], default="backends",
+                        help="dense vs sparse (default) or the sparse convolution paths")
     args = parser.parse_args()
     args.batch = args.batch or (1 if args.paper else 8)
     torch.set_flush_denormal(True)  # as buol.pipeline.run does
-    paper_scale(args) if args.paper else default_scale(args)
+    if args.paper:
+        paper_scale(args)
+    elif args.compare == "paths":
+        compare_paths(args)
+    else:
+        default_scale(args)
 
 
 if __name__ == "__main__":

@@ -131,6 +131,25 @@ def test_auto_path_follows_the_rule_builds_one_table_and_is_deterministic(monkey
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize(("autocast", "kind"), [(False, sparse3d.Pairs), (True, tuple)])
+def test_auto_path_keeps_bfloat16_autocast_on_im2col(monkeypatch, autocast, kind):
+    # Under bf16 autocast the per-offset path is slower (sparse3d_conv's measured rule), so
+    # auto builds the im2col tables there even above the pair threshold.
+    src, dst = _levels(2, seed=4)
+    monkeypatch.setattr(sparse3d_conv, "PAIR_MIN_ROWS", 0)
+    monkeypatch.setattr(sparse3d_conv, "PAIR_MAX_THREADS", torch.get_num_threads())
+    rows = torch.randn(src.size, 4, dtype=torch.float32)
+    weight = torch.randn(5, 4, 3, 3, 3, dtype=torch.float32)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+        out = sparse3d_conv.conv(rows, src, dst, weight, None, stride=2, padding=1)
+    built = [v for v in dst.tables.values() if not isinstance(v, str)]
+    assert len(built) == 1 and isinstance(built[0], kind)
+    assert out.dtype == (torch.bfloat16 if autocast else torch.float32)
+    reference = sparse3d_conv.conv(rows, src, dst, weight, None, stride=2, padding=1,
+                                   path="pairs")
+    torch.testing.assert_close(out.float(), reference, rtol=2e-2, atol=5e-2)
+
+
 def test_pairs_list_exactly_the_valid_reads_of_the_neighbour_table():
     src, _ = _levels(1, seed=9)
     for kernel, padding, dilation in ((3, 1, 1), (5, 2, 1), (3, 2, 2), (3, 0, 1)):

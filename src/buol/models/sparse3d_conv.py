@@ -1,9 +1,9 @@
 """Sparse 3D convolution on the levels of ``buol.models.sparse3d``, in plain PyTorch.
 
-Two paths compute a convolution, chosen per geometry by ``use_pairs``. im2col: one gather of
-the K neighbour rows per output site (``(N_dst, K * C_in)``, zero rows for inactive neighbours)
-and one matrix product; its backward gathers the input gradient through the reverse table.
-Per offset: for each kernel offset t, ``out[writes_t] += x[reads_t] @ W_t`` over the valid
+Two paths compute a convolution, chosen per geometry and dtype by ``use_pairs``. im2col: one
+gather of the K neighbour rows per output site (``(N_dst, K * C_in)``, zero rows for inactive
+neighbours) and one matrix product; its backward gathers the input gradient through the reverse
+table. Per offset: for each kernel offset t, ``out[writes_t] += x[reads_t] @ W_t`` over the valid
 pairs only; the output rows of one offset are unique, so each ``index_add_`` has one writer per
 row. Both recompute their gathers in the backward instead of saving K times the activations,
 and neither adds duplicate indices (``index_add_`` is serial on CPU and atomic on CUDA): the
@@ -165,28 +165,36 @@ class _PairConv(torch.autograd.Function):
 
 # The per-offset path pays a gather, a product and a scatter per kernel offset, im2col pays
 # gathering and multiplying the inactive neighbours' zero rows. Measured on 2 shared CPU cores
-# (``benchmarks/sparse_conv.py`` and layer replays of the 64^3 and 256^3 site sets): with one
-# thread per offset wins 1.3-3.5x once an offset has ~4k valid pairs, and loses below ~2k; with
-# two threads on a loaded machine its many short parallel calls stall and im2col wins 2-5x even
-# at 55k pairs per offset. On CUDA it is unmeasured, so im2col stays the default there.
+# (``benchmarks/sparse_conv.py`` and layer replays of the 64^3 and 256^3 site sets, float32):
+# with one thread per offset wins 1.3-3.5x once an offset has ~4k valid pairs, and loses below
+# ~2k; with two threads on a loaded machine its many short parallel calls stall and im2col wins
+# 2-5x even at 55k pairs per offset. Under bfloat16 autocast its K small bf16 products and their
+# float32 accumulation lose to im2col's one GEMM: one thread, a whole 3D training step at the
+# CPU default took 1.26x as long for BUOL and 1.20x for BU (``benchmarks/model3d.py --compare
+# paths --bf16 --steps 10``; in float32 1.06x / 0.96x, even). On CUDA it is unmeasured, so
+# im2col stays the default there.
 PAIR_MIN_ROWS = 4096
 PAIR_MAX_THREADS = 1
+PAIR_DTYPES = (torch.float32, torch.float64)
 
 
-def use_pairs(rows_per_offset: float, device: torch.device) -> bool:
+def use_pairs(rows_per_offset: float, device: torch.device,
+              dtype: torch.dtype = torch.float32) -> bool:
     """Whether a convolution runs per offset (``_PairConv``) rather than as one im2col GEMM,
-    given its mean number of valid (input, output) pairs per kernel offset."""
+    given its mean number of valid (input, output) pairs per kernel offset and the dtype it
+    computes in (the autocast dtype under autocast)."""
     return (device.type == "cpu" and torch.get_num_threads() <= PAIR_MAX_THREADS
-            and rows_per_offset >= PAIR_MIN_ROWS)
+            and dtype in PAIR_DTYPES and rows_per_offset >= PAIR_MIN_ROWS)
 
 
-def _choose(src: Level, dst: Level, geometry: tuple[int, int, int, int]) -> Pairs | tuple:
+def _choose(src: Level, dst: Level, geometry: tuple[int, int, int, int],
+            dtype: torch.dtype) -> Pairs | tuple:
     """The cached tables of the path ``use_pairs`` picks for this convolution geometry."""
-    key = ("path", id(src), *geometry)
+    key = ("path", id(src), *geometry, dtype)
     if key not in dst.tables:
         rows = offset_rows(src, dst, *geometry)
         per_offset = int((rows >= 0).sum()) / rows.shape[1]
-        dst.tables[key] = "pairs" if use_pairs(per_offset, rows.device) else "im2col"
+        dst.tables[key] = "pairs" if use_pairs(per_offset, rows.device, dtype) else "im2col"
         build = pairs if dst.tables[key] == "pairs" else neighbours
         build(src, dst, *geometry, rows=rows)
     if dst.tables[key] == "pairs":
@@ -211,7 +219,7 @@ def conv(rows: Tensor, src: Level, dst: Level, weight: Tensor, bias: Tensor | No
         out = rows @ weight.view(weight.shape[0], -1).t().to(rows.dtype)
     else:
         if path == "auto":
-            tables = _choose(src, dst, geometry)
+            tables = _choose(src, dst, geometry, _compute_dtype(rows))
         else:
             tables = (pairs if path == "pairs" else neighbours)(src, dst, *geometry)
         if isinstance(tables, Pairs):
