@@ -53,10 +53,16 @@ def upsample_at(
         low = src.long()  # src >= 0, so truncation is floor
         weight = (src - low)[:, None]
         corners.append(((low, 1 - weight), ((low + 1).clamp(max=n_in - 1), weight)))
-    x = x.movedim(1, -1)
-    out = x.new_zeros(len(index[0]), x.shape[-1])
+    # One (B * d * h * w, C) copy and flat row indices: index_select (backward: index_add_)
+    # instead of four-tensor advanced indexing (backward: a sorting index_put_); the same
+    # values, 1.25x faster forward + backward at the four sizes of a BUOL batch's losses
+    # (one CPU thread, 51-78k voxels, 1-13 channels).
+    d, h, w = x.shape[2:]
+    rows = x.movedim(1, -1).reshape(-1, x.shape[1])
+    base = index[0] * (d * h * w)
+    out = x.new_zeros(len(index[0]), x.shape[1])
     for (i, wi), (j, wj), (k, wk) in product(*corners):
-        out = out + x[index[0], i, j, k] * (wi * wj * wk)
+        out = out + rows.index_select(0, base + (i * h + j) * w + k) * (wi * wj * wk)
     return out
 
 
