@@ -170,9 +170,9 @@ class _PairConv(torch.autograd.Function):
 # ~2k; with two threads on a loaded machine its many short parallel calls stall and im2col wins
 # 2-5x even at 55k pairs per offset. Under bfloat16 autocast its K small bf16 products and their
 # float32 accumulation lose to im2col's one GEMM: one thread, a whole 3D training step at the
-# CPU default took 1.26x as long for BUOL and 1.20x for BU (``benchmarks/model3d.py --compare
-# paths --bf16 --steps 10``; in float32 1.06x / 0.96x, even). On CUDA it is unmeasured, so
-# im2col stays the default there.
+# CPU default took 1.11-1.26x as long for BUOL and 1.12-1.20x for BU (``benchmarks/model3d.py
+# --compare paths --bf16``, two runs; in float32 1.06x / 0.96x, even). On CUDA it is unmeasured,
+# so im2col stays the default there.
 PAIR_MIN_ROWS = 4096
 PAIR_MAX_THREADS = 1
 PAIR_DTYPES = (torch.float32, torch.float64)
