@@ -7,8 +7,8 @@
 # frames, validated after each (set here, so it does not follow changes of the default budget;
 # before: 10 epochs of it, 0.304-0.308 m val depth; the default 2D stage for 6 epochs, 0.35-0.36
 # m; and 4 before that, at which the seeds' thing mIoU spread 6.8 points, against 1.3 at 6).
-# Then per row 2 passes of the 3D stage (sparse backend) over the 1000 training frames (250 batches of 8; 75 before the sparse backend) and the
-# first 104 test frames (13 batches).
+# Then per row 2 passes of the 3D stage (sparse backend) over the 1000 training frames (250
+# batches of 8; 75 before the sparse backend) and the first 104 test frames (13 batches).
 #   python -m ablations.run --jobs 2     (= make ablations)
 defaults:
   - override /logger: default
