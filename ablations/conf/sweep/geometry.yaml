@@ -5,7 +5,7 @@
 # ablation sweep (it builds on that sweep's config, so the cache hands both sweeps the
 # same 2D model), so each row pairs with that sweep's bu / buol of its seed. Its results with the
 # 4-epoch 2D stage are in ablations/results/epochs4/geometry, the 12 cm ones (8-epoch 2D) in
-# ablations/results/voxel12/geometry.
+# ablations/results/voxel12/geometry, the 10-epoch ones in ablations/results/wide10/geometry.
 #   python -m ablations.run --jobs 2 +sweep=geometry      (report in ablations/results/geometry)
 defaults:
   - ablation  # its logger, 2D stage and 2D budget: one cached 2D model per seed for both
