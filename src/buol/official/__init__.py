@@ -1,0 +1,1 @@
+"""The released BUOL weights (``chtsy/buol``): their key layout, reading and conversion."""
