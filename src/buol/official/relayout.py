@@ -15,7 +15,7 @@ Relayout = Callable[[Tensor, torch.Size], Tensor]
 
 
 def _same(t: Tensor, shape: torch.Size) -> Tensor:
-    return t.reshape(shape) if t.numel() == torch.Size(shape).numel() and t.dim() != len(shape) else t
+    return t  # the loader checks the shape and names the key when it differs
 
 
 LAYOUTS: dict[str, tuple[Relayout, Relayout]] = {"same": (_same, _same)}
