@@ -22,8 +22,9 @@ class UpProjection(nn.Module):
     input.
     """
 
-    def __init__(self, in_channels: int, out_channels: int) -> None:
+    def __init__(self, in_channels: int, out_channels: int, align_corners: bool = False) -> None:
         super().__init__()
+        self.align_corners = bool(align_corners)  # official True (model/model2d/depth.py)
         self.main = nn.Sequential(
             conv_bn_relu(in_channels, out_channels, 5),
             nn.Conv2d(out_channels, out_channels, 3, padding=1, bias=False),
@@ -36,7 +37,7 @@ class UpProjection(nn.Module):
 
     def forward(self, x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
         """(B, in, h, w) -> (B, out, *size)."""
-        x = F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+        x = F.interpolate(x, size=size, mode="bilinear", align_corners=self.align_corners)
         return F.relu(self.main(x) + self.shortcut(x))
 
 
@@ -53,6 +54,8 @@ class DepthDecoder(nn.Module):
         mff_project: if set, a 1x1 conv + BN + ReLU first reduces every backbone level to this
             many channels at its own resolution. Official None: the MFF up-projections then run
             their 5x5 convs on all backbone channels at the output size, the decoder's main cost.
+        align_corners: bilinear upsampling of the up-projections maps corner to corner
+            (official True); False: half-pixel centres.
     """
 
     def __init__(
@@ -64,19 +67,20 @@ class DepthDecoder(nn.Module):
         mff_channels: int = 16,
         head_channels: int = 128,
         mff_project: int | None = None,
+        align_corners: bool = False,
     ) -> None:
         super().__init__()
         if len(decoder_channels) != 5:
             raise ValueError(f"decoder_channels needs 5 widths, got {decoder_channels}")
         d = decoder_channels
         self.reduce = conv_bn_relu(in_channels[3], d[0])
-        self.up = nn.ModuleList([UpProjection(d[i], d[i + 1]) for i in range(4)])
+        self.up = nn.ModuleList([UpProjection(d[i], d[i + 1], align_corners) for i in range(4)])
         if mff_project is None:
             self.mff_project = nn.ModuleList([nn.Identity() for _ in in_channels])
         else:
             self.mff_project = nn.ModuleList([conv_bn_relu(c, mff_project) for c in in_channels])
         mff_in = in_channels if mff_project is None else (mff_project,) * 4
-        self.mff_up = nn.ModuleList([UpProjection(c, mff_channels) for c in mff_in])
+        self.mff_up = nn.ModuleList([UpProjection(c, mff_channels, align_corners) for c in mff_in])
         self.mff_fuse = conv_bn_relu(4 * mff_channels, 4 * mff_channels, 5)
         fused = d[4] + 4 * mff_channels
         self.heads = nn.ModuleDict(

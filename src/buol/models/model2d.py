@@ -40,6 +40,8 @@ PAPER_KWARGS: dict[str, object] = {
     "depth_mff": 16,
     "depth_head": 128,
     "depth_mff_project": None,
+    "align_corners": True,
+    "aspp_pooling_bias": False,
 }
 
 
@@ -74,6 +76,11 @@ class Model2D(nn.Module):
             pooled res5 (pool, linear, ReLU, linear to one log-scale, the last layer zero so that
             it starts as the identity; depth x exp(s), s clamped to +-2). None: off, as Hu et al.
             and BUOL. Aimed at the one wrong scale per frame that follows the view's depth.
+        align_corners: every bilinear upsampling (decoders, up-projections, the outputs to the
+            lifting resolution) maps corner to corner, as the official code (True, needed by its
+            released weights); False: half-pixel centres (the CPU default).
+        aspp_pooling_bias: the ASPP image-pooling conv of both branches has a bias (official
+            False; the released weights have none).
     """
 
     def __init__(
@@ -101,6 +108,8 @@ class Model2D(nn.Module):
         depth_bias_init: float | None = None,
         depth_log: bool = False,
         depth_global_scale: int | None = None,
+        align_corners: bool = False,
+        aspp_pooling_bias: bool = True,
     ) -> None:
         super().__init__()
         width, height = image_size
@@ -117,6 +126,8 @@ class Model2D(nn.Module):
             project_channels=tuple(semantic_project),
             decoder_channels=semantic_decoder,
             head_channels=semantic_head,
+            align_corners=align_corners,
+            aspp_pooling_bias=aspp_pooling_bias,
         )
         self.instance = PanopticBranch(
             in_channels=channels,
@@ -126,6 +137,8 @@ class Model2D(nn.Module):
             project_channels=tuple(instance_project),
             decoder_channels=instance_decoder,
             head_channels=instance_head,
+            align_corners=align_corners,
+            aspp_pooling_bias=aspp_pooling_bias,
         )
         self.depth = DepthDecoder(
             in_channels=channels,
@@ -134,8 +147,10 @@ class Model2D(nn.Module):
             mff_channels=depth_mff,
             head_channels=depth_head,
             mff_project=depth_mff_project,
+            align_corners=align_corners,
         )
         self.depth_log = bool(depth_log)
+        self.align_corners = bool(align_corners)
         if depth_bias_init is not None:
             if depth_bias_init <= 0 and self.depth_log:
                 raise ValueError(
@@ -192,8 +207,8 @@ class Model2D(nn.Module):
         size = self.output_size
         outputs = {**self.semantic(features), **self.instance(features)}
         for name, x in outputs.items():
-            scale = size[0] / x.shape[-2]
-            x = F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+            scale = size[0] / x.shape[-2]  # official: (120 - 1) // (60 - 1), also 2
+            x = F.interpolate(x, size=size, mode="bilinear", align_corners=self.align_corners)
             # Offsets are pixel displacements: they grow with the resolution.
             outputs[name] = x * scale if name == "offset2d" else x
         outputs |= self.depth(features, size)

@@ -56,6 +56,8 @@ class ASPP(nn.Module):
         out_channels: channels of every branch and of the output.
         rates: dilation rates of the three 3x3 branches (official (3, 6, 9)).
         dropout: dropout after the projection (official 0.5).
+        pooling_bias: the image-pooling branch's 1x1 conv has a bias (official False:
+            ``model/model2d/aspp.py``; True, the CPU default, keeps older checkpoints loading).
     """
 
     def __init__(
@@ -65,6 +67,7 @@ class ASPP(nn.Module):
         out_channels: int,
         rates: tuple[int, int, int] = (3, 6, 9),
         dropout: float = 0.5,
+        pooling_bias: bool = True,
     ) -> None:
         super().__init__()
         self.branches = nn.ModuleList(
@@ -74,7 +77,9 @@ class ASPP(nn.Module):
         # No BN in the pooling branch: it sees one value per channel and image, which breaks BN
         # statistics at batch size 1.
         self.pooling = nn.Sequential(
-            nn.AdaptiveAvgPool2d(1), nn.Conv2d(in_channels, out_channels, 1), nn.ReLU(inplace=True)
+            nn.AdaptiveAvgPool2d(1),
+            nn.Conv2d(in_channels, out_channels, 1, bias=pooling_bias),
+            nn.ReLU(inplace=True),
         )
         self.project = nn.Sequential(
             conv_bn_relu(out_channels * (len(rates) + 2), out_channels), nn.Dropout(dropout)
@@ -97,6 +102,9 @@ class PanopticBranch(nn.Module):
         project_channels: widths of the skip projections of (res4, res3, res2).
         decoder_channels: width of the fused decoder features.
         head_channels: width of each head's separable conv.
+        align_corners: the decoder's bilinear upsampling maps corner to corner (official True:
+            ``model/model2d/predictor.py``); False: half-pixel centres.
+        aspp_pooling_bias: ``ASPP.pooling_bias`` (official False).
     """
 
     def __init__(
@@ -109,9 +117,17 @@ class PanopticBranch(nn.Module):
         project_channels: tuple[int, int, int],
         decoder_channels: int,
         head_channels: int,
+        align_corners: bool = False,
+        aspp_pooling_bias: bool = True,
     ) -> None:
         super().__init__()
-        self.aspp = ASPP(in_channels=in_channels[3], out_channels=aspp_channels, rates=aspp_rates)
+        self.align_corners = bool(align_corners)
+        self.aspp = ASPP(
+            in_channels=in_channels[3],
+            out_channels=aspp_channels,
+            rates=aspp_rates,
+            pooling_bias=aspp_pooling_bias,
+        )
         skips = in_channels[2::-1]  # res4, res3, res2
         self.project = nn.ModuleList(
             [conv_bn_relu(c, p) for c, p in zip(skips, project_channels, strict=True)]
@@ -153,7 +169,9 @@ class PanopticBranch(nn.Module):
         """
         x = self.aspp(features[3])
         for skip, project, fuse in zip(features[2::-1], self.project, self.fuse):
-            # Bilinear with half-pixel centres: skip sizes like 15 -> 8 are not exact multiples.
-            x = F.interpolate(x, size=skip.shape[-2:], mode="bilinear", align_corners=False)
+            # Skip sizes like 15 -> 8 are not exact multiples; corners or half-pixel centres.
+            x = F.interpolate(
+                x, size=skip.shape[-2:], mode="bilinear", align_corners=self.align_corners
+            )
             x = fuse(torch.cat([x, project(skip)], dim=1))
         return {name: head(x) for name, head in self.heads.items()}
