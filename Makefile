@@ -38,8 +38,16 @@ lint: install  ## ruff
 format: install
 	$(VENV)/bin/ruff format src tests benchmarks ablations train.py
 
-bench: install  ## speed/memory benchmarks (figures quoted in the README)
-	for b in benchmarks/*.py; do $(PY) $$b || exit 1; done
+# A quick set: each at a size that runs in well under a minute on 2 cores, without a generated
+# dataset. The figures in docs/benchmarks.md come from the longer commands quoted there.
+bench: install  ## quick speed benchmarks (minutes on 2 cores)
+	$(PY) benchmarks/timed.py -- $(PY) -c "import torch"
+	$(PY) benchmarks/prq.py --threads 2 --repeats 2 --no-naive
+	$(PY) benchmarks/model2d.py --steps 2
+	$(PY) benchmarks/lifting.py --repeats 1
+	$(PY) benchmarks/synthetic.py --frames 10 --workers 1
+	$(PY) benchmarks/gpu_smoke.py --grid 32 --image 64 48 --planes 25 --batch-2d 2 --batch-3d 1 \
+		--steps 3 --frames 4 --workers 1
 
 # Local pool of ABLATION_JOBS processes, cores / jobs threads each (ablations/pool.py);
 # ABLATION_JOBS=0 runs one Hydra multirun instead (e.g. ARGS="hydra/launcher=slurm").
