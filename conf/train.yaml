@@ -47,10 +47,10 @@ checkpoint:
   every_n_epochs: 1
 
 # Training budget per stage (merged into the trainer config of that stage): the CPU demo of
-# `make train`, sized for about 20 minutes on 2 cores, install and data included (20 min 8 s,
-# 20 min 36 s, then 19 min 43 s with the 2D outputs reused: docs/benchmarks.md, "make train").
-# The ablation sweep (ablations/conf/sweep/ablation.yaml) trains its 2D stage 6 epochs, hence its
-# own 2D cache key.
+# `make train`, sized for about 20 minutes on 2 cores, install and data included (measured:
+# docs/benchmarks.md, "make train").
+# The ablation sweep (ablations/conf/sweep/ablation.yaml) sets its own 2D stage and epochs, hence
+# its own 2D cache key.
 # The 2D model learns from scratch: 2 epochs left every thing class far below 60 % IoU (val thing
 # mIoU 11-14 %, seeds 0-1), 4 gave 76 % (docs/speed2d.md). The 3D stage (sparse backend) passes
 # twice over the 1000 training frames: 250 steps, 3.3x the 75 of before.
