@@ -133,6 +133,61 @@ def test_pretrained_errors(tmp_path) -> None:
         Model2D(backbone="vgg16")
 
 
+def _hub(monkeypatch, tmp_path, fail: bool = True):
+    """A temporary torch hub cache; any download attempt fails (tests never download)."""
+    from urllib.error import URLError
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
+    monkeypatch.setattr(torch.hub, "_hub_dir", None)  # get_dir() follows TORCH_HOME
+
+    def offline(url, *args, **kwargs):
+        raise URLError("[Errno -3] Temporary failure in name resolution")
+
+    monkeypatch.setattr(torch.hub, "download_url_to_file", offline)
+    return tmp_path / "torch" / "hub" / "checkpoints"
+
+
+def test_pretrained_imagenet_reads_the_hub_cache_of_the_v1_file(monkeypatch, tmp_path) -> None:
+    from buol.models.backbone2d import IMAGENET_URLS
+
+    cache = _hub(monkeypatch, tmp_path)
+    assert IMAGENET_URLS["resnet50"].endswith("/resnet50-19c8e357.pth")  # the official file
+    torch.manual_seed(4)
+    reference = torchvision.models.resnet18(weights=None)
+    cache.mkdir(parents=True)
+    torch.save(reference.state_dict(), cache / "resnet18-5c106cde.pth")  # placed, not fetched
+    model = Model2D(pretrained="imagenet", **TINY)
+    torch.testing.assert_close(
+        model.backbone.layer3[0].conv2.weight, reference.layer3[0].conv2.weight
+    )
+    assert not torch.equal(Model2D(**TINY).backbone.stem[0].weight, reference.conv1.weight)
+
+
+def test_pretrained_imagenet_offline_is_one_line_naming_the_local_path(monkeypatch, tmp_path):
+    from buol.models.backbone2d import ImageNetUnavailable
+
+    cache = _hub(monkeypatch, tmp_path)
+    with pytest.raises(ImageNetUnavailable) as err:
+        Model2D(pretrained="imagenet", **TINY)
+    text = str(err.value)
+    assert "\n" not in text and "Temporary failure in name resolution" in text
+    assert "model.stage2d.model.pretrained=/path/to/resnet18-5c106cde.pth" in text
+    assert str(cache / "resnet18-5c106cde.pth") in text and not list(cache.glob("*.pth"))
+
+
+@pytest.mark.parametrize("experiment", ["front3d_paper", "matterport_paper"])
+def test_the_paper_experiments_start_from_imagenet_and_the_official_2d_options(experiment):
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    with initialize_config_dir(version_base="1.3", config_dir=str(conf)):
+        cfg = compose("train", overrides=[f"experiment={experiment}"]).model.stage2d.model
+    assert (cfg.backbone, cfg.pretrained) == ("resnet50", "imagenet")
+    assert cfg.align_corners is True and cfg.aspp_pooling_bias is False
+
+
 def test_bad_images_and_sizes() -> None:
     model = Model2D(image_size=(64, 48), **TINY)
     with pytest.raises(ValueError, match=r"expected shape \(B, 3, 48, 64\), got \(1, 3, 48, 60\)"):
@@ -305,8 +360,9 @@ def test_semantic_top_k_is_the_mean_of_the_hardest_weighted_pixels() -> None:
     batch = _random_batch(b, h, w, 3, classes=c)
     batch["semantic2d"][0, 0, :3] = 255  # ignored pixels never count as hard
     logits = torch.randn(b, c, h, w)
-    loss = Loss2D(semantic_top_k=0.25, center=0, offset=0, depth=0, gradient=0, normal=0,
-                  occupancy=0)
+    loss = Loss2D(
+        semantic_top_k=0.25, center=0, offset=0, depth=0, gradient=0, normal=0, occupancy=0
+    )
     got = loss({"semantic2d": logits}, batch)["loss_semantic2d"].item()
     values = []  # naive: every pixel's weighted CE, sorted, the top quarter averaged
     for i in range(b):
@@ -404,8 +460,9 @@ def _frame_log_ratios(pred: torch.Tensor, gt: torch.Tensor, i: int) -> list[floa
 def test_depth_scale_is_the_squared_mean_log_ratio_per_frame() -> None:
     b, h, w = 2, 4, 5
     batch = _random_batch(b, h, w, 3)
-    loss = Loss2D(semantic=0, center=0, offset=0, depth=0, gradient=0, normal=0, occupancy=0,
-                  depth_scale=3.0)
+    loss = Loss2D(
+        semantic=0, center=0, offset=0, depth=0, gradient=0, normal=0, occupancy=0, depth_scale=3.0
+    )
     pred = batch["depth"].unsqueeze(1).clamp_min(0.5) * torch.tensor([1.2, 0.7]).view(2, 1, 1, 1)
     got = loss({"depth": pred}, batch)
     assert set(got) == {"loss_depth_scale"}
@@ -489,14 +546,17 @@ def test_depth_global_scale_starts_as_the_identity_and_scales_each_frame_by_its_
 def test_depth_robust_false_is_the_plain_l1_and_its_gradient_does_not_fade() -> None:
     b, h, w = 2, 4, 5
     batch = _random_batch(b, h, w, 3)
-    pred = (batch["depth"].unsqueeze(1) + torch.linspace(-2, 2, h * w).view(1, 1, h, w))
+    pred = batch["depth"].unsqueeze(1) + torch.linspace(-2, 2, h * w).view(1, 1, h, w)
     pred.requires_grad_(True)
     kwargs = dict(semantic=0, center=0, offset=0, gradient=0, normal=0, occupancy=0, depth=1.0)
     plain = Loss2D(depth_robust=False, **kwargs)({"depth": pred}, batch)["loss_depth"]
     robust = Loss2D(**kwargs)({"depth": pred}, batch)["loss_depth"]
     errors = [  # naive: |pred - gt| over the valid pixels
         abs(pred[i, 0, y, x].item() - batch["depth"][i, y, x].item())
-        for i in range(b) for y in range(h) for x in range(w) if batch["depth"][i, y, x] > 0
+        for i in range(b)
+        for y in range(h)
+        for x in range(w)
+        if batch["depth"][i, y, x] > 0
     ]
     assert plain.item() == pytest.approx(sum(errors) / len(errors), rel=1e-5)
     logs = [math.log(e + 0.5) + math.log(2.0) for e in errors]

@@ -10,7 +10,9 @@ bn_recalibration_batches: 0
 model:
   _target_: buol.models.model2d.Model2D
   backbone: resnet18
-  pretrained: null  # local path to a torchvision ResNet state dict; nothing is downloaded
+  # A local path to a torchvision ResNet state dict, or imagenet: torchvision's V1 weights,
+  # downloaded once into the torch hub cache (experiment=front3d_paper sets it). null: random.
+  pretrained: null
   num_classes: 13
   num_planes: ${data.num_planes}
   image_size: ${data.image_size}

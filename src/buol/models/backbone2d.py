@@ -1,12 +1,15 @@
 """ResNet encoder of the 2D model: torchvision ResNet built without weights, res2..res5 out.
 
-Nothing is ever downloaded: ImageNet weights come from a local torchvision state dict
-(``pretrained=path``), e.g. ``resnet50-19c8e357.pth`` (the V1 weights the official code uses).
+ImageNet weights come from a local torchvision state dict (``pretrained=PATH``) or, with
+``pretrained=imagenet``, from torchvision's V1 files (``resnet50-19c8e357.pth``, the file the
+official code loads), downloaded once into the torch hub cache (``$TORCH_HOME/hub/checkpoints``)
+with a progress bar and the hash of the file name checked. Nothing else is ever downloaded.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+from urllib.error import URLError
 
 import torch
 import torchvision
@@ -17,14 +20,55 @@ CHANNELS: dict[str, tuple[int, int, int, int]] = {
     "resnet34": (64, 128, 256, 512),
     "resnet50": (256, 512, 1024, 2048),
 }
+IMAGENET = "imagenet"
+# torchvision's V1 ImageNet weights, the URLs of model/model2d/resnet.py in chtsy/buol; the
+# hex part of each name is the prefix of the file's SHA-256 (checked by torch.hub).
+IMAGENET_URLS: dict[str, str] = {
+    "resnet18": "https://download.pytorch.org/models/resnet18-5c106cde.pth",
+    "resnet34": "https://download.pytorch.org/models/resnet34-333f7ec4.pth",
+    "resnet50": "https://download.pytorch.org/models/resnet50-19c8e357.pth",
+}
+
+
+class ImageNetUnavailable(RuntimeError):
+    """``pretrained=imagenet`` could not get the file; the message names the local option."""
+
+
+def imagenet_state_dict(name: str) -> dict[str, torch.Tensor]:
+    """torchvision's V1 ImageNet state dict of ResNet ``name``, from the hub cache or downloaded.
+
+    Raises:
+        ImageNetUnavailable: offline, or the download failed or had the wrong hash (one line
+            naming the URL, the cache path and ``pretrained=PATH``).
+    """
+    url = IMAGENET_URLS[name]
+    filename = url.rsplit("/", 1)[1]
+    cached = Path(torch.hub.get_dir()) / "checkpoints" / filename
+    try:  # a cached file is read as it is; a download is hashed before it is kept
+        return torch.hub.load_state_dict_from_url(
+            url, map_location="cpu", progress=True, check_hash=True, weights_only=True
+        )
+    except (URLError, OSError, RuntimeError) as err:
+        reason = " ".join(str(err).split())
+        raise ImageNetUnavailable(
+            f"pretrained=imagenet: cannot get {url} ({reason}); download it where you can and "
+            f"place it at {cached}, or pass model.stage2d.model.pretrained=/path/to/{filename}"
+        ) from None
 
 
 def _load_state_dict(net: nn.Module, path: str | Path, name: str) -> None:
-    """Load a torchvision ResNet state dict into ``net``; ``fc.*`` may be absent (unused here)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"pretrained weights for {name} not found: {path}")
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    """Load a torchvision ResNet state dict (a file, or ``"imagenet"``) into ``net``; ``fc.*``
+    may be absent (unused here)."""
+    if str(path) == IMAGENET:
+        path, state = Path(IMAGENET_URLS[name]), imagenet_state_dict(name)
+    else:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"pretrained weights for {name} not found: {path} (pretrained=imagenet "
+                "downloads torchvision's)"
+            )
+        state = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"{path}: expected a torchvision {name} state dict (name -> tensor)")
     expected = net.state_dict()
@@ -49,8 +93,8 @@ class ResNetBackbone(nn.Module):
 
     Args:
         name: ``"resnet18"``, ``"resnet34"`` or ``"resnet50"``.
-        pretrained: local path to a torchvision state dict of that ResNet, or None for random
-            initialisation.
+        pretrained: local path to a torchvision state dict of that ResNet, ``"imagenet"``
+            (torchvision's V1 weights through the hub cache), or None for random initialisation.
 
     Attributes:
         channels: channels of (res2, res3, res4, res5).

@@ -53,7 +53,8 @@ class Model2D(nn.Module):
 
     Args:
         backbone: torchvision ResNet name (``resnet18``, ``resnet34``, ``resnet50``).
-        pretrained: local path to a torchvision state dict for the backbone, or None.
+        pretrained: local path to a torchvision state dict for the backbone, "imagenet"
+            (torchvision's V1 weights, downloaded once into the torch hub cache), or None.
         num_classes: semantic logits (13).
         num_planes: M, multi-plane occupancy logits (official 100).
         image_size: (W, H) of the input image, both divisible by 4.
