@@ -69,6 +69,7 @@ def peak_memory_gib() -> float:
 def compose_config(args, root: Path):
     overrides = [
         "experiment=front3d_paper", "data=synthetic", f"data.root={root}",
+        "model.stage2d.model.pretrained=null",  # the device machine has no network (ImageNet)
         f"data.image_size=[{args.image[0]},{args.image[1]}]",
         f"data.grid_size={args.grid}", f"data.voxel_size={7.68 / args.grid}",
         f"data.num_planes={args.planes}", f"data.num_workers={args.workers}",

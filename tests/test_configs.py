@@ -42,7 +42,7 @@ def test_paper_experiment_sets_the_paper_scale():
     assert _compose("data.root=/nonexistent").model.stage2d.model.depth_bias_init == 2.6
     assert cfg.budget.stage2d.max_steps == 50000 and cfg.budget.stage2d.batch_size == 32
     assert list(cfg.model.stage3d.scheduler.milestones) == [32000, 38000]
-    model2d = instantiate(cfg.model.stage2d.model)
+    model2d = instantiate(cfg.model.stage2d.model, pretrained=None)  # tests never download
     assert model2d.output_size == (120, 160)
     # Iteration schedules: validation every 5000 global steps, not inherited epoch counting.
     for stage in ("stage2d", "stage3d"):
@@ -99,7 +99,7 @@ def test_paper_experiment_keeps_the_effective_batch_of_8_with_the_memory_recipe(
     assert trainer.accumulate_grad_batches == 1 and trainer.max_steps == 40000
     net = instantiate(cfg.model.stage3d.model)
     assert net.backend == "sparse"
-    paper = Model3D(fusion="hadamard", **PAPER_SCALE)
+    paper = Model3D(fusion="hadamard", **PAPER_SCALE, center_head=True)  # official center3d
     assert sum(p.numel() for p in net.parameters()) == sum(p.numel() for p in paper.parameters())
     assert net.checkpointing == "none"
     ddp = _compose("experiment=front3d_paper", "data.root=/x", "trainer=ddp", "trainer.num_nodes=2")

@@ -12,6 +12,9 @@ model:
   stage2d:
     model:
       backbone: resnet50
+      # torchvision's V1 ImageNet ResNet-50 (resnet50-19c8e357), as the official code starts;
+      # downloaded once into the torch hub cache, or pretrained=/path/to/resnet50-19c8e357.pth.
+      pretrained: imagenet
       aspp_rates: [3, 6, 9]
       semantic_aspp: 256
       semantic_project: [128, 64, 32]
@@ -26,6 +29,8 @@ model:
       depth_head: 128
       depth_mff_project: null
       depth_bias_init: null  # PyTorch's initialisation, as the official code
+      align_corners: true  # the official decoders upsample corner to corner
+      aspp_pooling_bias: false  # the official ASPP pooling conv has no bias
     loss:
       semantic_top_k: 1.0  # plain CE, as in BUOL's code
       depth: 10.0
@@ -44,6 +49,9 @@ model:
       norm: instance
       stem_block: residual  # the official stem: a BasicBlock per branch, 16 + 16 channels
       head_kernel: 5  # the official heads: a 5^3 conv at the head width, then 1^3 (PAPER_SCALE)
+      # The official instance branch always holds the 3D center head (trained, not used by the
+      # grouping), so the released weights load only into a model that has it.
+      center_head: true
       # The official sparse network (docs/sparse3d.md): 1.17 GiB of activations per 256^3
       # sample in float32 (benchmarks/model3d.py --paper, CPU), against 12.6 GiB in bf16 dense.
       backend: sparse

@@ -9,9 +9,10 @@
 #     python -m buol.data.check /path/to/matterport --dataset matterport
 #   then train:
 #     python train.py experiment=matterport_paper data.root=/path/to/matterport trainer=gpu
-# The official code starts Matterport training from its released 3D-Front model; this config
-# starts from ImageNet (resnet50) unless a 3D-Front 2D model is given: ckpt_2d=PATH freezes it
-# as it is (no 2D training on Matterport), a departure from the official fine-tuning.
+# The official code starts Matterport training from its released 3D-Front model. This config's
+# 2D stage starts from ImageNet (pretrained=imagenet, set by front3d_paper, as the official
+# 2D backbone); ckpt_2d=PATH freezes a trained 2D model as it is (no 2D training on
+# Matterport), a departure from the official fine-tuning.
 defaults:
   - front3d_paper
   - override /data: matterport
