@@ -16,8 +16,10 @@ input: ???
 # Camera of the photos at their own size: 'intrinsics="fx,fy,cx,cy"' (pixels; quoted, or Hydra
 # reads the commas as a sweep) | front3d | matterport | PATH.npy
 intrinsics: null
-# crop: largest centred region of the model's aspect ratio, then resize; resize: stretch.
-fit: crop
+# crop: largest centred region of the model's aspect ratio, then resize; resize: stretch;
+# official: stretch with PIL's default filter, as the official demo.py. null: official for a
+# released BUOL file (ckpt_path=front3d.pth), crop for buol's checkpoints.
+fit: null
 split: test
 # With input=data: export the ground truth of each frame instead of predicting (no ckpt needed).
 export_gt: false
@@ -33,6 +35,9 @@ out: ${paths.output_dir}
 level: 0.5
 meshes: true
 preview: true
+# Also write NAME_2d.npz: the 2D heads at the lifting resolution (depth, center, offset,
+# occupancy_logits, semantic_logits, semantic, class_names; buol.predict.outputs2d).
+save_2d: false
 # Title of the preview images (null: the input's name and the model).
 title: null
 

@@ -17,6 +17,7 @@ from PIL import Image, UnidentifiedImageError
 from buol.data.io import read_npy
 from buol.geometry import FRONT3D_INTRINSICS, Intrinsics
 
+FITS = ("crop", "resize", "official")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 # The camera of the Matterport3D sample frame (../shared/reference-data), at 320 x 240. Its
 # cameras differ slightly per frame; pass the frame's own with 'intrinsics="fx,fy,cx,cy"' or .npy.
@@ -117,11 +118,13 @@ def fit_to_model(
     """Bring an (h, w, 3) uint8 photo and its camera to the model's input ``size`` = (W, H).
 
     ``fit="crop"`` first cuts the largest centred region of the model's aspect ratio (pixels
-    keep their shape, as in training), ``fit="resize"`` stretches the whole photo. The resize
-    is bilinear (antialiased when shrinking); the camera follows ``Intrinsics.rescale``.
+    keep their shape, as in training), ``fit="resize"`` stretches the whole photo, bilinear
+    (antialiased when shrinking). ``fit="official"`` stretches it as the official ``demo.py``
+    does, with PIL's default ``Image.resize`` filter (bicubic). The camera follows
+    ``Intrinsics.rescale``.
     """
-    if fit not in ("crop", "resize"):
-        raise InputError(f"fit must be 'crop' or 'resize', got {fit!r}")
+    if fit not in FITS:
+        raise InputError(f"fit must be one of {', '.join(FITS)}, got {fit!r}")
     height, width = rgb.shape[:2]
     if (camera.width, camera.height) != (width, height):
         raise InputError(
@@ -143,9 +146,10 @@ def fit_to_model(
                          width=cw, height=ch)  # fmt: skip
     image = region
     if (cw, ch) != tuple(size):
-        image = np.asarray(
-            Image.fromarray(np.ascontiguousarray(region)).resize(size, Image.Resampling.BILINEAR)
-        )
+        pil = Image.fromarray(np.ascontiguousarray(region))
+        # demo.py calls image.resize([320, 240]): PIL's default filter, whatever it is
+        image = np.asarray(pil.resize(size) if fit == "official" else
+                           pil.resize(size, Image.Resampling.BILINEAR))  # fmt: skip
     image = np.array(image)  # own, writeable copy (PIL arrays are read-only)
     return ModelInput(image=image, camera=cropped.rescale(*size), crop=(left, top, cw, ch))
 

@@ -17,6 +17,8 @@ from torch import Tensor
 
 from buol.lit.frozen2d import model_spec
 from buol.lit.stage2d import STAGE_KEY
+from buol.official.build import stage3d_from_released
+from buol.official.reader import is_released, unwrap
 from buol.safe_load import CheckpointError, check_choices, load_checkpoint
 
 AUTOCAST = {"bf16-mixed": torch.bfloat16, "16-mixed": torch.float16}
@@ -27,7 +29,9 @@ def load_stage3d(path: str | Path, cfg: DictConfig):
     """The ``buol.lit.Stage3D`` of a 3D-stage checkpoint, in eval mode.
 
     Args:
-        path: ``model3d.ckpt`` (weights only) or ``checkpoints_3d/last.ckpt`` of a run.
+        path: ``model3d.ckpt`` (weights only) or ``checkpoints_3d/last.ckpt`` of a run, or a
+            released BUOL file (``buol.official``; ``cfg`` of ``experiment=front3d_paper`` or
+            ``matterport_paper``).
         cfg: a composed config with the run's ``model`` and ``data`` groups (predict.yaml);
             ``trust_checkpoint`` lifts the weights-only rule (``buol.safe_load``).
 
@@ -39,6 +43,11 @@ def load_stage3d(path: str | Path, cfg: DictConfig):
     """
     path = Path(path)
     ckpt = load_checkpoint(path, trust=bool(cfg.get("trust_checkpoint")), option="ckpt")
+    if is_released(ckpt):  # front3d.pth / matterport3d.pth of chtsy/buol, read strictly
+        source = f"ckpt_path={path}"
+        module = stage3d_from_released(unwrap(ckpt, source), cfg, source)
+        module.official_weights = True  # predict.py then pre-processes as demo.py does
+        return module
     stage = ckpt.get(STAGE_KEY) if isinstance(ckpt, dict) else None
     if stage == "2d":
         raise CheckpointError(
@@ -98,7 +107,7 @@ def infer(module, image: Tensor, intrinsic: Tensor, batch: dict | None = None) -
     Returns:
         ``frames``: per frame ``semantic`` / ``instance`` (G, G, G) int64 and ``geometry``
         (G, G, G) float32 TDF in voxels (``Stage3D.predict_panoptic``); ``pan2d``: per frame
-        ``Panoptic2D``; ``depth``: (B, h, w) float metres.
+        ``Panoptic2D``; ``depth``: (B, h, w) float metres; ``out2d``: the 2D model's outputs.
     """
     if module.reads_ground_truth and batch is None:
         raise CheckpointError(
@@ -116,4 +125,5 @@ def infer(module, image: Tensor, intrinsic: Tensor, batch: dict | None = None) -
     )  # fmt: skip
     outputs = {"out2d": out2d, "pan2d": pan2d, "lifted": lifted, "out3d": module.model(lifted)}
     frames = module.predict_panoptic({"image": image, "intrinsic": intrinsic}, outputs)
-    return {"frames": frames, "pan2d": pan2d, "depth": out2d["depth"].float().squeeze(1)}
+    depth = out2d["depth"].float().squeeze(1)
+    return {"frames": frames, "pan2d": pan2d, "depth": depth, "out2d": out2d}

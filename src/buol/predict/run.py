@@ -20,6 +20,7 @@ from buol.geometry import Intrinsics
 from buol.predict.config import checkpoint_option
 from buol.predict.images import InputError, fit_to_model, list_images, load_image, parse_intrinsics
 from buol.predict.model import CheckpointError, autocast, infer, load_stage3d
+from buol.predict.outputs2d import save_2d
 from buol.report import format_table
 
 log = logging.getLogger("buol.predict")
@@ -92,8 +93,18 @@ def _batch_size(cfg: DictConfig) -> int:
     return int(cfg.batch_size or cfg.budget.stage3d.get("batch_size") or cfg.data.batch_size)
 
 
+def resolve_fit(cfg: DictConfig, module) -> str:
+    """``cfg.fit``, or when it is null the default of the weights: ``official`` (demo.py's
+    pre-processing) for a released BUOL file, ``crop`` for buol's checkpoints."""
+    fit = cfg.get("fit")
+    if fit is None:
+        return "official" if getattr(module, "official_weights", False) else "crop"
+    return str(fit)
+
+
 def _predict_images(cfg: DictConfig, module, files: list[Path], out: Path) -> list:
     size = (int(cfg.data.image_size[0]), int(cfg.data.image_size[1]))
+    fit = resolve_fit(cfg, module)
     lift = (size[0] // cfg.data.downsample, size[1] // cfg.data.downsample)
     failures, device = [], torch.device(cfg.device)
     chunks = list(_batches(files, _batch_size(cfg)))
@@ -103,7 +114,7 @@ def _predict_images(cfg: DictConfig, module, files: list[Path], out: Path) -> li
             try:
                 rgb = load_image(path)
                 camera = parse_intrinsics(cfg.intrinsics, rgb.shape[1], rgb.shape[0])
-                prepared = fit_to_model(rgb, camera, size, fit=cfg.fit)
+                prepared = fit_to_model(rgb, camera, size, fit=fit)
                 lifted_camera = prepared.camera.rescale(*lift)
                 k = torch.from_numpy(lifted_camera.matrix()).float()
                 grid = module.lifting.grid(k, *lift)  # ValueError: frustum does not fit
@@ -119,7 +130,7 @@ def _predict_images(cfg: DictConfig, module, files: list[Path], out: Path) -> li
             result = infer(module, image.float().div(255).to(device), intrinsic)
         for b, (path, camera, prepared, _, grid) in enumerate(ready):
             meta = {"input": str(path), "checkpoint": _ckpt(cfg), "model": cfg.model.name,
-                    "photo_camera": _camera(camera), "fit": cfg.fit,
+                    "photo_camera": _camera(camera), "fit": fit,
                     "crop_left_top_width_height": list(prepared.crop),
                     "title": cfg.title or f"{path.name}: {cfg.model.name} prediction"}  # fmt: skip
             _export(cfg, out, path.stem, result, b, grid, prepared.image, meta, failures)
@@ -193,6 +204,8 @@ def _update(metric, frames: list, batch: dict, device) -> None:
 def _export(cfg, out: Path, name: str, result: dict, b: int, grid, image, meta, failures):
     frame, pan = result["frames"][b], result["pan2d"][b]
     try:
+        if cfg.get("save_2d") and "out2d" in result:  # NAME_2d.npz: the 2D heads as computed
+            save_2d(out, name, result["out2d"], b)
         export_frame(
             out, name, grid=grid, things=class_table(cfg.data.dataset).things, image=image,
             volumes={k: v.cpu().numpy() for k, v in frame.items()},
