@@ -117,18 +117,35 @@ def test_default_widths_forward_at_64() -> None:
 
 
 def test_eval_fills_outside_region_and_upsamples_inside() -> None:
+    """The official densification: stride-2 heads kept where region & frustum holds at their
+    corner voxel, the empty values elsewhere, then trilinear with align_corners=True."""
     model = Model3D(**SMALL, region_kernel=3).eval()
     lifted = lifted_input("hadamard", 2, 16)
+    lifted["frustum"] = torch.ones_like(lifted["mask"])
+    lifted["frustum"][:, :, :, 12:] = False
     with torch.no_grad():
         dense, coarse = model(lifted), model(lifted, dense=False)
-    region = dilate(lifted["mask"], 3)[:, None]
-    assert 0 < region.float().mean() < 1
+    region = dilate(lifted["mask"], 3) & lifted["frustum"]
+    keep = region[:, None, ::2, ::2, ::2]
+    assert 0 < keep.float().mean() < 1
     fills = {"occupancy3d": -1.0, "geometry": 3.0, "semantic3d": 0.0, "offset3d": 0.0}
     for key, fill in fills.items():
         assert coarse[key].shape[2:] == (8, 8, 8)
-        up = upsample(coarse[key], (16, 16, 16))
-        expected = torch.where(region, up, torch.tensor(fill))
-        torch.testing.assert_close(dense[key], expected)
+        off = ~keep.expand_as(coarse[key])
+        assert (coarse[key][off] == fill).all() and (coarse[key][~off] != fill).any()
+        ref = torch.nn.functional.interpolate(
+            coarse[key], size=(16, 16, 16), mode="trilinear", align_corners=True
+        )
+        torch.testing.assert_close(dense[key], ref)
+        # corner to corner: full-grid voxel 2k (k = 0, 7 -> 0, 15) reads stride-2 cell k exactly
+        torch.testing.assert_close(dense[key][..., 0, 0, 15], coarse[key][..., 0, 0, 7])
+    with pytest.raises(AssertionError):  # control: the align_corners=False resampling differs
+        torch.testing.assert_close(
+            dense["geometry"],
+            torch.nn.functional.interpolate(
+                coarse["geometry"], size=(16, 16, 16), mode="trilinear", align_corners=False
+            ),
+        )
 
 
 def test_training_mode_returns_stride2_outputs_and_same_loss_as_dense() -> None:

@@ -43,30 +43,50 @@ def _levels(stride: int, seed: int = 0) -> tuple[Level, Level]:
 
 
 @pytest.mark.parametrize("path", ["pairs", "im2col", "auto"])
-@pytest.mark.parametrize(("kernel", "stride", "dilation", "padding"),
-                         [(1, 1, 1, 0), (3, 1, 1, 1), (5, 1, 1, 2), (3, 1, 2, 2), (3, 1, 3, 3),
-                          (3, 2, 1, 1), (1, 2, 1, 0), (5, 2, 1, 2), (5, 1, 2, 4), (3, 1, 1, 0),
-                          (3, 1, 2, 1)])
+@pytest.mark.parametrize(
+    ("kernel", "stride", "dilation", "padding"),
+    [
+        (1, 1, 1, 0),
+        (3, 1, 1, 1),
+        (5, 1, 1, 2),
+        (3, 1, 2, 2),
+        (3, 1, 3, 3),
+        (3, 2, 1, 1),
+        (1, 2, 1, 0),
+        (5, 2, 1, 2),
+        (5, 1, 2, 4),
+        (3, 1, 1, 0),
+        (3, 1, 2, 1),
+    ],
+)
 def test_conv_equals_dense_conv_at_the_sites(kernel, stride, dilation, padding, path):
     src, dst = _levels(stride)
     if stride == 2 and (8 + 2 * padding - dilation * (kernel - 1) - 1) // 2 + 1 != 4:
         pytest.skip("output lattice is not the coarser level")
     if stride == 1 and 2 * padding != dilation * (kernel - 1):
-        dst = Level(src.mask[:, :8 + 2 * padding - dilation * (kernel - 1),
-                             :8 + 2 * padding - dilation * (kernel - 1),
-                             :8 + 2 * padding - dilation * (kernel - 1)].clone(), 1)
+        dst = Level(
+            src.mask[
+                :,
+                : 8 + 2 * padding - dilation * (kernel - 1),
+                : 8 + 2 * padding - dilation * (kernel - 1),
+                : 8 + 2 * padding - dilation * (kernel - 1),
+            ].clone(),
+            1,
+        )
     g = torch.Generator().manual_seed(1)
     rows = torch.randn(src.size, 4, generator=g, requires_grad=True)
     weight = torch.randn(5, 4, kernel, kernel, kernel, generator=g, requires_grad=True)
     bias = torch.randn(5, generator=g, requires_grad=True)
     grad_out = torch.randn(dst.size, 5, generator=g)
 
-    out = sparse3d_conv.conv(rows, src, dst, weight, bias, stride=stride, padding=padding,
-                        dilation=dilation, path=path)
+    out = sparse3d_conv.conv(
+        rows, src, dst, weight, bias, stride=stride, padding=padding, dilation=dilation, path=path
+    )
     grads = torch.autograd.grad((out * grad_out).sum(), (rows, weight, bias))
 
-    dense = F.conv3d(src.densify(rows), weight, bias, stride=stride, padding=padding,
-                     dilation=dilation)
+    dense = F.conv3d(
+        src.densify(rows), weight, bias, stride=stride, padding=padding, dilation=dilation
+    )
     assert dense.shape[2:] == dst.mask.shape[1:]
     expected = dst.rows_of(dense)
     ref_grads = torch.autograd.grad((expected * grad_out).sum(), (rows, weight, bias))
@@ -80,8 +100,10 @@ def test_conv_gradcheck_and_chunking(monkeypatch, path):
     src, dst = _levels(2, seed=3)
     rows = torch.randn(src.size, 2, requires_grad=True)
     weight = torch.randn(3, 2, 3, 3, 3, requires_grad=True)
-    fn = lambda x, w: sparse3d_conv.conv(x, src, dst, w, None, stride=2, padding=1,  # noqa: E731
-                                    path=path)
+
+    def fn(x, w):
+        return sparse3d_conv.conv(x, src, dst, w, None, stride=2, padding=1, path=path)
+
     assert torch.autograd.gradcheck(fn, (rows, weight))
     whole = fn(rows, weight)
     monkeypatch.setattr(sparse3d_conv, "_CHUNK_ELEMENTS", 7)  # many small chunks
@@ -100,8 +122,15 @@ def test_conv_on_an_empty_level_and_into_an_empty_level(path):
     assert rows.grad.shape == (0, 4) and not weight.grad.any()
     # an active source read by no output site: zero gradients
     x = torch.randn(src.size, 4, requires_grad=True)
-    out = sparse3d_conv.conv(x, src, Level(torch.zeros(3, 8, 8, 8, dtype=torch.bool), 1), weight,
-                        None, padding=1, path=path)
+    out = sparse3d_conv.conv(
+        x,
+        src,
+        Level(torch.zeros(3, 8, 8, 8, dtype=torch.bool), 1),
+        weight,
+        None,
+        padding=1,
+        path=path,
+    )
     out.sum().backward()
     assert out.shape == (0, 3) and not x.grad.any()
 
@@ -145,8 +174,7 @@ def test_auto_path_keeps_bfloat16_autocast_on_im2col(monkeypatch, autocast, kind
     built = [v for v in dst.tables.values() if not isinstance(v, str)]
     assert len(built) == 1 and isinstance(built[0], kind)
     assert out.dtype == (torch.bfloat16 if autocast else torch.float32)
-    reference = sparse3d_conv.conv(rows, src, dst, weight, None, stride=2, padding=1,
-                                   path="pairs")
+    reference = sparse3d_conv.conv(rows, src, dst, weight, None, stride=2, padding=1, path="pairs")
     torch.testing.assert_close(out.float(), reference, rtol=2e-2, atol=5e-2)
 
 
@@ -198,21 +226,28 @@ def test_upsample_embed_mean_and_norms_equal_their_masked_dense_forms():
     mask = _random_mask(3, 8, 0.2, 11)
     mask[2] = False
     mask[2, 3, 3, 3] = True  # a frame with one site
-    sites = build_sites(mask, frustum=None, region=dilate(mask, 3), padding_kernel=3,
-                        prune_kernels=(3, 3, 3))
+    sites = build_sites(
+        mask, frustum=None, region=dilate(mask, 3), padding_kernel=3, prune_kernels=(3, 3, 3)
+    )
     coarse, fine = sites.encoder[4], sites.decoder[2]
     g = torch.Generator().manual_seed(2)
     dense = coarse.densify(torch.randn(coarse.size, 3, generator=g))
     sparse = fields.Field(coarse.rows_of(dense), coarse, sites, True)
     masked = fields.Field(dense, coarse, sites, False)
-    skip = fields.Field(sites.encoder[2].rows_of(torch.ones(3, 1, 4, 4, 4)), sites.encoder[2],
-                        sites, True)
-    # nearest upsampling goes through the stride-4 decoder level first
-    up4 = fields.upsample_to(sparse, fields.Field(None, sites.encoder[4], sites, True))
+    skip = fields.Field(
+        sites.encoder[2].rows_of(torch.ones(3, 1, 4, 4, 4)), sites.encoder[2], sites, True
+    )
+    # the k4 stride-2 transposed conv goes through the stride-4 decoder level first
+    weight = torch.randn(3, 3, 4, 4, 4, generator=g, dtype=torch.float64)
+    up4 = fields.transposed(weight, sparse, sites.decoder[4])
     assert up4.level is sites.decoder[4]
-    up_sparse = fields.upsample_to(fields.Field(up4.data, sites.decoder[4], sites, True), skip)
-    up_dense = F.interpolate(up4.to_dense(), size=(4, 4, 4), mode="nearest") * fine.mask[:, None]
-    torch.testing.assert_close(up_sparse.to_dense(), up_dense)
+    up_sparse = fields.transposed(weight, up4, fine)
+    up_masked = fields.transposed(
+        weight, fields.Field(up4.to_dense(), up4.level, sites, False), fine
+    )
+    up_dense = F.conv_transpose3d(up4.to_dense(), weight, stride=2)[:, :, :4, :4, :4]
+    torch.testing.assert_close(up_sparse.to_dense(), up_dense * fine.mask[:, None])
+    torch.testing.assert_close(up_masked.to_dense(), up_sparse.to_dense())
     embedded = fields.embed(skip, up_sparse)
     assert embedded.level is fine
     torch.testing.assert_close(embedded.to_dense(), sites.encoder[2].mask[:, None].double())
@@ -242,8 +277,9 @@ def test_sites_follow_the_official_rules():
     frustum = torch.ones_like(mask)
     frustum[:, :, :, 8:] = False
     region = dilate(mask, 3)
-    sites = build_sites(mask, frustum=frustum, region=region, padding_kernel=3,
-                        prune_kernels=(3, 3, 3))
+    sites = build_sites(
+        mask, frustum=frustum, region=region, padding_kernel=3, prune_kernels=(3, 3, 3)
+    )
     assert sites.input.counts.tolist() == [4, 1]
     assert bool(sites.input.mask[1, 8, 8, 8])
     # stride 2: cells of the lifted voxels and of their 3^3 padding inside the frustum
@@ -261,15 +297,13 @@ def test_sites_follow_the_official_rules():
         assert torch.equal(dec & enc, enc)
     grown = sites.decoder[2].mask & ~sites.encoder[2].mask  # created sites: within the frustum
     assert grown.any() and not (grown & ~frustum[:, ::2, ::2, ::2]).any()
-    assert set(sites.counts()) == {"input", "enc2", "enc4", "enc8", "enc16", "dec8", "dec4",
-                                   "dec2"}
+    assert set(sites.counts()) == {"input", "enc2", "enc4", "enc8", "enc16", "dec8", "dec4", "dec2"}
 
 
 def test_batch_norm_on_rows_follows_nn_batch_norm():
     mask = _random_mask(2, 8, 0.3, 13)
     level = Level(mask, 1)
-    sites = build_sites(mask, frustum=None, region=mask, padding_kernel=1,
-                        prune_kernels=(1, 1, 1))
+    sites = build_sites(mask, frustum=None, region=mask, padding_kernel=1, prune_kernels=(1, 1, 1))
     rows = torch.randn(level.size, 3) * 2 + 1
     ours, ref = nn.BatchNorm3d(3), nn.BatchNorm1d(3)
     for momentum in (0.1, None):

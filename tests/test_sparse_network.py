@@ -10,8 +10,13 @@ from buol.models.losses3d import Loss3D
 from buol.models.model3d import Model3D
 
 G = 16
-SMALL = dict(stem_channels=8, encoder_channels=(8, 8, 16, 16), decoder_channels=(8, 8, 8),
-             skip_channels=(8, 8, 8), aspp_rates=(1, 2))
+SMALL = dict(
+    stem_channels=8,
+    encoder_channels=(8, 8, 16, 16),
+    decoder_channels=(8, 8, 8),
+    skip_channels=(8, 8, 8),
+    aspp_rates=(1, 2),
+)
 
 
 def _lifted(instance_channels: int | None = None) -> dict[str, torch.Tensor]:
@@ -25,7 +30,9 @@ def _lifted(instance_channels: int | None = None) -> dict[str, torch.Tensor]:
         "semantic": torch.rand(3, 13, G, G, G, generator=g).softmax(1),
         "occupancy": torch.rand(3, 1, G, G, G, generator=g),
         "depth_code": torch.randn(3, 2, G, G, G, generator=g),
-        "mask": mask, "band": mask, "frustum": frustum,
+        "mask": mask,
+        "band": mask,
+        "frustum": frustum,
     }
     if instance_channels:
         out["instance"] = torch.rand(3, instance_channels, G, G, G, generator=g)
@@ -46,8 +53,9 @@ def _run(model: Model3D, lifted: dict, train: bool) -> tuple[dict, dict]:
 
 CASES = {
     "buol-batch": dict(fusion="hadamard"),
-    "bu-instance-heads": dict(fusion="concat", norm="instance", head_kernel=3,
-                              stem_block="residual", decoder_kernel=5),
+    "bu-instance-heads": dict(
+        fusion="concat", norm="instance", head_kernel=3, stem_block="residual", decoder_kernel=5
+    ),
     "bu3d": dict(fusion="concat", center_head=True),
     "tdpd": dict(fusion="instance", instance_channels=5),
 }
@@ -70,7 +78,9 @@ def test_sparse_equals_masked_dense(case):
             assert grad is not None and grads_s[name] is not None, name
             # relative to the tensor's scale: batch-norm backward amplifies rounding in
             # elements far below it (measured worst 5e-12 of the largest element)
-            error = (grads_s[name] - grad).abs().max() / grad.abs().max().clamp_min(1e-12)
+            # (the stem shortcut bias before instance norm has a zero gradient, rounding only,
+            # amplified by eps 1e-8 on the one-site frame)
+            error = (grads_s[name] - grad).abs().max() / grad.abs().max().clamp_min(1e-3)
             assert error < 1e-9, (name, float(error))
     for (name, a), b in zip(masked.named_buffers(), sparse.buffers(), strict=True):
         torch.testing.assert_close(b, a, msg=name)  # BatchNorm running statistics
@@ -88,10 +98,16 @@ def test_backends_share_one_state_dict_and_differ_only_in_semantics():
     with torch.no_grad():
         a, b = dense(lifted), other(lifted)
     assert a.keys() == b.keys()
-    region = torch.nn.functional.max_pool3d(lifted["mask"][:, None].float(), 3, 1, 1) > 0
-    # off the region both fill the empty values; inside the networks differ (norms, bleeding)
-    assert torch.equal(a["geometry"][~region], b["geometry"][~region])
-    assert not torch.allclose(a["semantic3d"], b["semantic3d"])
+    output = dense.output_region(lifted)  # (region & frustum): the stride-2 heads' bound
+    with torch.no_grad():
+        coarse_a, coarse_b = dense(lifted, dense=False), other(lifted, dense=False)
+    off = ~output[:, None, ::2, ::2, ::2]
+    assert off.any() and (coarse_a["geometry"][off] == 3.0).all()
+    assert (coarse_b["geometry"][off] == 3.0).all()
+    # on the full grid, away from the bound, both read only filled stride-2 cells
+    far = ~(torch.nn.functional.max_pool3d(output[:, None].float(), 7, 1, 3) > 0)
+    assert far.any() and torch.equal(a["geometry"][far], b["geometry"][far])
+    assert not torch.allclose(a["semantic3d"], b["semantic3d"])  # inside: norms, bleeding
 
 
 def test_sparse_backend_trains_with_the_losses_under_bf16():

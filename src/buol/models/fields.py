@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from buol.models import sparse3d, sparse3d_conv
-from buol.models.ops3d import upsample
+from buol.models.ops3d import conv_transpose
 from buol.models.sites3d import Sites
 from buol.models.sparse3d import Level
 
@@ -64,11 +64,14 @@ def apply(layer: nn.Module, x: Tensor | Field) -> Tensor | Field:
     if isinstance(layer, nn.Conv3d):
         return conv(layer, x)
     if isinstance(layer, nn.BatchNorm3d | nn.InstanceNorm3d):
-        return x.like(_norm_rows(layer, x.data, x.level)) if x.sparse else x.like(
-            x.level.densify(_norm_rows(layer, x.level.rows_of(x.data), x.level)))
+        return (
+            x.like(_norm_rows(layer, x.data, x.level))
+            if x.sparse
+            else x.like(x.level.densify(_norm_rows(layer, x.level.rows_of(x.data), x.level)))
+        )
     if isinstance(layer, nn.ReLU):
         return x.like(F.relu(x.data))
-    if isinstance(layer, nn.Dropout3d):
+    if isinstance(layer, nn.Dropout):
         return dropout(layer, x)
     if isinstance(layer, nn.Identity):
         return x
@@ -85,8 +88,16 @@ def conv(layer: nn.Conv3d, x: Field) -> Field:
         raise ValueError(f"no level below stride {x.level.stride} for a stride-2 convolution")
     if not x.sparse:
         return x.like(layer(x.data) * dst.mask[:, None], dst)
-    rows = sparse3d_conv.conv(x.data, x.level, dst, layer.weight, layer.bias, stride=stride,
-                         padding=layer.padding[0], dilation=layer.dilation[0])
+    rows = sparse3d_conv.conv(
+        x.data,
+        x.level,
+        dst,
+        layer.weight,
+        layer.bias,
+        stride=stride,
+        padding=layer.padding[0],
+        dilation=layer.dilation[0],
+    )
     return x.like(rows, dst)
 
 
@@ -137,14 +148,16 @@ def _affine(layer: nn.Module, x: Tensor) -> Tensor:
     return x * layer.weight + layer.bias if layer.affine else x
 
 
-def dropout(layer: nn.Dropout3d, x: Field) -> Field:
-    """Channel dropout per frame (one draw of (B, C) in either mode, so both agree)."""
+def dropout(layer: nn.Dropout, x: Field) -> Field:
+    """Element-wise dropout of the site features (``MinkowskiDropout`` is ``nn.Dropout`` on the
+    (N, C) rows); the masked backend draws the same (N, C) values and spreads them on its
+    volume, so both agree."""
     if not layer.training or layer.p == 0:
         return x
-    batch, channels = x.level.mask.shape[0], x.data.shape[1]
-    keep = (torch.rand(batch, channels, device=x.data.device) >= layer.p).to(x.data.dtype)
-    keep = keep / (1 - layer.p)
-    return x.like(x.data * (keep[x.level.frame] if x.sparse else keep[:, :, None, None, None]))
+    level = x.level
+    keep = torch.rand(level.size, x.data.shape[1], device=x.data.device) >= layer.p
+    keep = keep.to(x.data.dtype) / (1 - layer.p)
+    return x.like(x.data * (keep if x.sparse else level.densify(keep)))
 
 
 def cat(parts: list[Tensor | Field]) -> Tensor | Field:
@@ -154,18 +167,29 @@ def cat(parts: list[Tensor | Field]) -> Tensor | Field:
     return parts[0].like(torch.cat([p.data for p in parts], 1))
 
 
-def upsample_to(x: Tensor | Field, skip: Tensor | Field) -> Tensor | Field:
-    """Nearest upsampling to the skip's resolution; on fields to the decoder level of the skip's
-    stride, where sites without an active parent start at zero."""
-    if not isinstance(x, Field):
-        return upsample(x, skip.shape[2:], mode="nearest")
-    dst = x.sites.decoder[skip.level.stride]
+def transposed(weight: Tensor, x: Field, dst: Level) -> Field:
+    """The k4 stride-2 transposed convolution (``blocks3d.TransposedConv3d``) from the level of
+    ``x`` onto the finer level ``dst``; weight (C_in, C_out, 4, 4, 4).
+
+    Every site of ``dst`` gets the sum over its active coarse cells, so a site with none (an
+    encoder site the upsampling did not reach) starts at zero, as in ``sparse_cat_union``."""
     if not x.sparse:
-        up = upsample(x.data, dst.mask.shape[1:], mode="nearest")
-        return x.like(up * dst.mask[:, None], dst)
-    parents = sparse3d.parent_rows(dst, x.level)
-    padded = torch.cat([x.data, x.data.new_zeros(1, x.data.shape[1])])
-    return x.like(padded[torch.where(parents < 0, x.level.size, parents)], dst)
+        out = conv_transpose(x.data, weight, dst.mask.shape[1:])
+        return x.like(out * dst.mask[:, None], dst)
+    rows = x.data
+    padded = torch.cat([rows, rows.new_zeros(1, rows.shape[1])])
+    w = weight.to(rows.dtype) if not torch.is_autocast_enabled(rows.device.type) else weight
+    parts, order = [], []
+    for sites, table, taps in sparse3d.transposed_rows(dst, x.level):
+        cols = padded.index_select(0, table.reshape(-1)).view(len(sites), -1)  # (N_c, 8 C_in)
+        w_c = w[:, :, taps[:, 0], taps[:, 1], taps[:, 2]].permute(2, 0, 1)  # (8, C_in, C_out)
+        parts.append(cols @ w_c.reshape(-1, w.shape[1]))
+        order.append(sites)
+    out = torch.cat(parts) if parts else rows.new_zeros(0, weight.shape[1])
+    inverse = torch.empty_like(torch.cat(order)) if order else torch.zeros(0, dtype=torch.long)
+    if order:
+        inverse[torch.cat(order)] = torch.arange(len(inverse), device=inverse.device)
+    return x.like(out[inverse], dst)
 
 
 def embed(x: Tensor | Field, like: Tensor | Field) -> Tensor | Field:

@@ -44,13 +44,17 @@ class Model3D(nn.Module):
     """Dense 3D encoder-decoder of BUOL and its baselines.
 
     The stem halves the grid, the encoder reaches stride 16, the three decoders (semantic,
-    instance, geometry) come back to stride 2 and the heads are trilinearly upsampled to the
-    full grid (``align_corners=False``, see ``ops3d``). In training mode ``forward`` returns
-    the stride-2 head outputs by default, which ``Loss3D`` samples where it needs them; in eval
-    mode it returns the full grid, and outside the lifted region dilated by ``region_kernel``
-    the outputs hold the empty values of the official densification (occupancy logit -1,
-    geometry = truncation, everything else 0), so untrained voxels never read as surface. The
-    loss region of ``Loss3D`` must use the same kernel. Outputs are float32 under autocast too.
+    instance, geometry) come back to stride 2. The official densification (``bottom_up.py``)
+    then keeps the stride-2 heads where ``mask = region & frustum`` holds at their corner voxel
+    (region: the lifted voxels dilated by ``region_kernel``, the official ``mask3d``) and fills
+    the rest with the empty values (occupancy logit -1, geometry = truncation, everything else
+    0), so untrained voxels never read as surface; the full grid is their trilinear upsampling
+    with ``align_corners=True`` (``ops3d``). In training mode ``forward`` returns the filled
+    stride-2 heads by default, which ``Loss3D`` samples where it needs them; in eval mode the
+    full grid. The loss region of ``Loss3D`` must use the same kernel. Outputs are float32
+    under autocast too. With ``PAPER_SCALE`` (and ``center_head=True``, the official instance
+    branch's ``center3d``) this is the official 3D network layer for layer
+    (``buol.official.table3d``); the CPU default changes only config values.
 
     Args:
         fusion: stem variant (module docstring).
@@ -97,12 +101,11 @@ class Model3D(nn.Module):
             network: activations and norm statistics only on the site sets of ``sites3d``,
             computed by gather-GEMM) or ``"masked"`` (the same semantics as dense volumes zeroed
             off the sites: the exact reference of ``"sparse"``, as slow as dense). All three
-            share the parameters; sparse and masked fill the stride-2 heads off the decoder's
-            sites with the empty values before upsampling, as the official densification does.
+            share the parameters, and the densification above.
         padding_kernel: edge of the dilation that adds zero-feature padding sites around the
             lifted voxels (official 5 at 3 cm: ``conf/lengths`` ``sparse_padding``).
-        prune_kernels: edges of the output-region dilations that bound the decoder sites at
-            strides 2, 4 and 8 (official 3, 5, 9 at 3 cm: ``decoder_prune``).
+        prune_kernels: edges of the dilations of ``region & frustum`` that bound the decoder
+            sites at strides 2, 4 and 8 (official 3, 5, 9 at 3 cm: ``decoder_prune``).
     """
 
     def __init__(
@@ -142,9 +145,14 @@ class Model3D(nn.Module):
         self.num_classes = num_classes
         self.instance_channels = instance_channels
         self.region_kernel = region_kernel
+        if norm not in ("batch", "instance"):
+            raise ValueError(f"norm must be 'batch' or 'instance', got {norm!r}")
         main_channels = instance_channels if fusion == "instance" else num_classes
         self.stem = Stem3d(
-            fusion=fusion, main_channels=main_channels, channels=stem_channels, norm=norm,
+            fusion=fusion,
+            main_channels=main_channels,
+            channels=stem_channels,
+            norm=norm,
             block=stem_block,
         )
         self.encoder = ResNet3d(stem_channels, channels=encoder_channels, norm=norm)
@@ -212,28 +220,33 @@ class Model3D(nn.Module):
             ``instance_channels`` ``instance3d`` (B, K + 1, G, G, G) logits. All float32.
         """
         size = self._check(lifted)
+        output = self.output_region(lifted)
         if self.backend == "dense":
             inputs = {
                 key: x.contiguous(memory_format=self.layout) if x.dim() == 5 else x
                 for key, x in lifted.items()
             }
         else:
-            sites = self.sites(lifted)
+            sites = self.sites(lifted, output)
             sparse = self.backend == "sparse"
-            inputs = {key: field_of(lifted[key], sites, sparse=sparse)
-                      for key in FUSION_KEYS[self.fusion]}
+            inputs = {
+                key: field_of(lifted[key], sites, sparse=sparse) for key in FUSION_KEYS[self.fusion]
+            }
         ckpt = self.training and torch.is_grad_enabled() and self.checkpointing != "none"
         every = ckpt and self.checkpointing == "all"
         features = [_segment(every, self.stem, inputs)]
         for stage in self.encoder.stages:
             features.append(_segment(ckpt, stage, features[-1]))
         coarse = {}
+        # the official densification: the stride-2 heads where `output` holds at their corner
+        keep = output[:, None, ::2, ::2, ::2]
         for name, decoder in self.decoders.items():
             heads = _segment(every, self.heads[name], _segment(every, decoder, features[1:]))
-            if self.backend != "dense":  # the official densification of the stride-2 heads
-                heads = {key: x.to_dense(self.empty[key]) for key, x in heads.items()}
-            # float32 (bf16 under autocast) in the default layout for the losses and grouping
-            coarse |= {key: x.float().contiguous() for key, x in heads.items()}
+            for key, x in heads.items():
+                x = x.to_dense(self.empty[key]) if self.backend != "dense" else x
+                # float32 (bf16 under autocast) in the default layout for losses and grouping
+                x = x.float().contiguous()
+                coarse[key] = torch.where(keep, x, x.new_tensor(self.empty[key]))
         if self.semantic_prior and "semantic" in lifted:
             where = lifted["mask"]
             if self.prior_region == "band":
@@ -245,25 +258,31 @@ class Model3D(nn.Module):
             )
         if not (dense if dense is not None else not self.training):
             return coarse
-        region = None
-        if self.region_kernel is not None and not self.training:
-            region = dilate(lifted["mask"], self.region_kernel)[:, None]
-        outputs = {}
-        for name, x in coarse.items():
-            out = upsample(x, size)
-            if region is not None:
-                out = torch.where(region, out, out.new_tensor(self.empty[name]))
-            outputs[name] = out
-        return outputs
+        return {name: upsample(x, size) for name, x in coarse.items()}
 
-    def sites(self, lifted: dict[str, Tensor]) -> Sites:
-        """The site sets of the sparse and masked backends for one lifted batch."""
-        mask = lifted["mask"]
-        # without a region bound every voxel may hold an output
-        region = torch.ones_like(mask) if self.region_kernel is None else dilate(
-            mask, self.region_kernel)
-        return build_sites(mask, frustum=lifted.get("frustum"), region=region,
-                           padding_kernel=self.padding_kernel, prune_kernels=self.prune_kernels)
+    def output_region(self, lifted: dict[str, Tensor]) -> Tensor:
+        """(B, G, G, G) bool: the official ``mask = mask3d & frustum``, the lifted voxels
+        dilated by ``region_kernel`` (every voxel when None) within ``lifted["frustum"]``
+        (when given)."""
+        if self.region_kernel is None:
+            x = lifted[FUSION_KEYS[self.fusion][0]]
+            region = torch.ones((x.shape[0], *x.shape[2:]), dtype=torch.bool, device=x.device)
+        else:
+            region = dilate(lifted["mask"], self.region_kernel)
+        frustum = lifted.get("frustum")
+        return region if frustum is None else region & frustum
+
+    def sites(self, lifted: dict[str, Tensor], output: Tensor | None = None) -> Sites:
+        """The site sets of the sparse and masked backends for one lifted batch
+        (``output``: ``output_region(lifted)`` when already computed)."""
+        output = self.output_region(lifted) if output is None else output
+        return build_sites(
+            lifted["mask"],
+            frustum=lifted.get("frustum"),
+            region=output,
+            padding_kernel=self.padding_kernel,
+            prune_kernels=self.prune_kernels,
+        )
 
     def _check(self, lifted: dict[str, Tensor]) -> torch.Size:
         """Raise a ValueError naming the key at fault; return the grid size (G, G, G)."""

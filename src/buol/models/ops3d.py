@@ -1,11 +1,10 @@
-"""Functional ops on (B, C, D, H, W) volumes: trilinear upsampling (dense and at given voxels)
-and binary dilation.
+"""Functional ops on (B, C, D, H, W) volumes: trilinear upsampling (dense and at given voxels),
+binary dilation and the k4 stride-2 transposed convolution of the decoders.
 
-Upsampling (decoder stages and the final stride-2 -> full-grid step) is trilinear with
-``align_corners=False`` everywhere: it maps output voxel ``x`` to input ``(x + 0.5) / 2 - 0.5``
-at any grid size, so there is no size-dependent drift (the official 128^3 -> 256^3
-``align_corners=True`` maps ``k`` to ``2.008 k``). Training and inference use the same layers, so
-the constant quarter-voxel phase relative to the strided convolutions is learned.
+Upsampling of the stride-2 heads to the full grid is trilinear with ``align_corners=True``, as
+the official densification (``bottom_up.py``): output voxel ``x`` reads input
+``x (in - 1) / (out - 1)`` (128^3 -> 256^3: ``k`` -> ``0.498 k``), so the corner voxels of both
+grids coincide.
 """
 
 from __future__ import annotations
@@ -23,11 +22,11 @@ def upsample(
     size: tuple[int, ...] | torch.Size,
     mode: Literal["trilinear", "nearest"] = "trilinear",
 ) -> Tensor:
-    """Resize (B, C, d, h, w) to ``size``: trilinear, ``align_corners=False`` (module docstring),
+    """Resize (B, C, d, h, w) to ``size``: trilinear, ``align_corners=True`` (module docstring),
     or nearest."""
     if mode == "nearest":
         return F.interpolate(x, size=tuple(size), mode="nearest")
-    return F.interpolate(x, size=tuple(size), mode="trilinear", align_corners=False)
+    return F.interpolate(x, size=tuple(size), mode="trilinear", align_corners=True)
 
 
 def upsample_at(
@@ -35,9 +34,9 @@ def upsample_at(
 ) -> Tensor:
     """``upsample(x, size)[b, :, i, j, k]`` at given voxels without building the dense volume.
 
-    Same source coordinates and weights as the trilinear ``align_corners=False`` kernel
-    (src = (dst + 0.5) * in / out - 0.5, clamped to [0, in - 1]), so losses on a few voxels
-    of the full grid cost a gather instead of a full-grid upsampling.
+    Same source coordinates and weights as the trilinear ``align_corners=True`` kernel
+    (src = dst * (in - 1) / (out - 1), 0 when out = 1), so losses on a few voxels of the full
+    grid cost a gather instead of a full-grid upsampling.
 
     Args:
         x: (B, C, d, h, w) float volume.
@@ -49,7 +48,8 @@ def upsample_at(
     """
     corners = []
     for dst, n_in, n_out in zip(index[1:], x.shape[2:], size, strict=True):
-        src = ((dst.to(x.dtype) + 0.5) * (n_in / n_out) - 0.5).clamp(min=0)
+        scale = (n_in - 1) / (n_out - 1) if n_out > 1 else 0.0
+        src = (dst.to(x.dtype) * scale).clamp(0, n_in - 1)
         low = src.long()  # src >= 0, so truncation is floor
         weight = (src - low)[:, None]
         corners.append(((low, 1 - weight), ((low + 1).clamp(max=n_in - 1), weight)))
@@ -95,3 +95,31 @@ def dilate(mask: Tensor, kernel_size: int) -> Tensor:
             out |= padded.narrow(dim, shift, n)
         mask = out
     return mask
+
+
+def bf16_short_depth(input: Tensor, weight: Tensor, extent: int) -> bool:
+    """Whether a convolution of depth ``extent`` (voxels its kernel spans) must avoid the CPU
+    bfloat16 weight-gradient kernel for this input."""
+    if input.device.type != "cpu" or not (torch.is_grad_enabled() and weight.requires_grad):
+        return False
+    bf16 = (
+        weight.dtype == torch.bfloat16
+        or input.dtype == torch.bfloat16
+        or (torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16)
+    )
+    return bf16 and input.dim() == 5 and input.shape[2] < extent
+
+
+def conv_transpose(x: Tensor, weight: Tensor, size: tuple[int, ...] | torch.Size) -> Tensor:
+    """``F.conv_transpose3d(x, weight, stride=2)`` cropped to ``size`` (the fine grid).
+
+    In float32 on the CPU under bfloat16 when the input is shallower than the kernel, for the
+    oneDNN bfloat16 weight-gradient bug of ``Conv3d`` (its docstring)."""
+    if bf16_short_depth(x, weight, weight.shape[2]):
+        with torch.autocast("cpu", enabled=False):
+            out = F.conv_transpose3d(x.float(), weight.float(), stride=2)
+        out = out if weight.dtype == torch.float32 else out.to(weight.dtype)
+    else:
+        out = F.conv_transpose3d(x, weight, stride=2)
+    d, h, w = size
+    return out[:, :, :d, :h, :w]

@@ -47,12 +47,12 @@ class Level:
 
     def __post_init__(self) -> None:
         if self.mask.dim() != 4 or self.mask.dtype != torch.bool:
-            raise ValueError(f"a level mask is (B, d, h, w) bool, got {tuple(self.mask.shape)} "
-                             f"{self.mask.dtype}")
+            raise ValueError(
+                f"a level mask is (B, d, h, w) bool, got {tuple(self.mask.shape)} {self.mask.dtype}"
+            )
         self.flat = self.mask.view(-1).nonzero()[:, 0]  # (N,) linear cell of each row
         self.coords = torch.stack(torch.unravel_index(self.flat, self.mask.shape), 1)
-        self.index = torch.full((self.mask.numel(),), -1, dtype=torch.long,
-                                device=self.mask.device)
+        self.index = torch.full((self.mask.numel(),), -1, dtype=torch.long, device=self.mask.device)
         self.index[self.flat] = torch.arange(len(self.flat), device=self.mask.device)
         self.index = self.index.view(self.mask.shape)
         self.counts = torch.bincount(self.coords[:, 0], minlength=self.mask.shape[0])
@@ -88,8 +88,9 @@ class Level:
         return torch.where(inside, rows, torch.full_like(rows, -1))
 
 
-def offset_rows(src: Level, dst: Level, kernel: int, stride: int, padding: int,
-                 dilation: int) -> Tensor:
+def offset_rows(
+    src: Level, dst: Level, kernel: int, stride: int, padding: int, dilation: int
+) -> Tensor:
     """(N_dst, K) int64: the input row output site c reads through offset t, -1 where none.
 
     Built from linear cell indices per axis (broadcast over the kernel's three axes), so its
@@ -107,8 +108,15 @@ def offset_rows(src: Level, dst: Level, kernel: int, stride: int, padding: int,
     return src.index.view(-1)[lin].masked_fill_(~ok.flatten(1), -1)
 
 
-def neighbours(src: Level, dst: Level, kernel: int, stride: int, padding: int,
-               dilation: int, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def neighbours(
+    src: Level,
+    dst: Level,
+    kernel: int,
+    stride: int,
+    padding: int,
+    dilation: int,
+    rows: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
     """The im2col gather tables of a convolution from ``src`` to ``dst`` (cached on ``dst``).
 
     Output site c reads input cell ``c * stride - padding + o * dilation`` for each offset
@@ -158,8 +166,15 @@ class Pairs:
     valid: float
 
 
-def pairs(src: Level, dst: Level, kernel: int, stride: int, padding: int, dilation: int,
-          rows: Tensor | None = None) -> Pairs:
+def pairs(
+    src: Level,
+    dst: Level,
+    kernel: int,
+    stride: int,
+    padding: int,
+    dilation: int,
+    rows: Tensor | None = None,
+) -> Pairs:
     """The per-offset pair lists of a convolution from ``src`` to ``dst`` (cached on ``dst``);
     ``rows``: its ``offset_rows`` table when already built."""
     key = ("pairs", id(src), kernel, stride, padding, dilation)
@@ -183,14 +198,43 @@ def pairs(src: Level, dst: Level, kernel: int, stride: int, padding: int, dilati
     return dst.tables[key]
 
 
-def parent_rows(fine: Level, coarse: Level) -> Tensor:
-    """(N_fine,) rows of ``coarse`` holding each fine site's parent cell (nearest upsampling),
-    -1 where the parent cell is inactive."""
-    key = ("parent", id(coarse))
-    if key not in fine.tables:
-        cells = torch.cat([fine.coords[:, :1], fine.coords[:, 1:] // 2], 1)
-        fine.tables[key] = coarse.lookup(cells)
-    return fine.tables[key]
+def transposed_rows(fine: Level, coarse: Level) -> list[tuple[Tensor, Tensor, Tensor]]:
+    """The gather tables of the k4 stride-2 transposed convolution from ``coarse`` to ``fine``
+    (cached on ``fine``), one per parity class of the fine sites.
+
+    Fine cell n reads coarse cell I through kernel offset a = n - 2I in {0..3} per axis
+    (MinkowskiEngine's even-kernel rule, ``blocks3d.TransposedConv3d``): the two cells
+    I = n // 2 - j, j in {0, 1}, with a = n % 2 + 2 j. Sites of one parity class (n % 2 per axis)
+    share their 8 offsets.
+
+    Returns:
+        per class with sites: ``sites`` (N_c,) int64 fine rows, ``rows`` (N_c, 8) int64 coarse
+        rows (N_coarse, the appended zero row, where inactive or outside) and ``taps`` (8, 3)
+        int64 kernel offsets (a0, a1, a2) of the 8 columns.
+    """
+    key = ("transposed", id(coarse))
+    if key in fine.tables:
+        return fine.tables[key]
+    device = fine.coords.device
+    j = torch.tensor(
+        [(j0, j1, j2) for j0 in (0, 1) for j1 in (0, 1) for j2 in (0, 1)], device=device
+    )  # (8, 3)
+    parity = fine.coords[:, 1:] % 2
+    classes = (parity * torch.tensor([4, 2, 1], device=device)).sum(1)
+    out = []
+    for c in range(8):
+        sites = (classes == c).nonzero()[:, 0]
+        if not len(sites):
+            continue
+        coords = fine.coords[sites]
+        cells = torch.cat(
+            [coords[:, None, :1].expand(-1, 8, 1), coords[:, None, 1:] // 2 - j], 2
+        )  # (N_c, 8, 4)
+        rows = coarse.lookup(cells)
+        rows = torch.where(rows < 0, torch.full_like(rows, coarse.size), rows)
+        out.append((sites, rows, parity[sites[0]] + 2 * j))
+    fine.tables[key] = out
+    return out
 
 
 def embed_rows(sub: Level, full: Level) -> Tensor:

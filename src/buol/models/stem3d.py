@@ -34,12 +34,20 @@ class Stem3d(nn.Module):
         channels: output width (even); each branch has ``channels // 2``.
         norm: normalisation.
         block: ``"conv"``, one Conv-norm-ReLU per branch (the paper's "Conv"), or
-            ``"residual"``, one stride-2 ``BasicBlock3d`` per branch (the official code's stem,
-            16 + 16 channels with instance norm at ``stem_channels=32``).
+            ``"residual"``, one stride-2 ``BasicBlock3d`` per branch whose shortcut conv has a
+            bias (the official code's stem, 16 + 16 channels with instance norm at
+            ``stem_channels=32``).
     """
 
-    def __init__(self, *, fusion: Fusion, main_channels: int, channels: int, norm: Norm,
-                 block: Literal["conv", "residual"] = "conv") -> None:
+    def __init__(
+        self,
+        *,
+        fusion: Fusion,
+        main_channels: int,
+        channels: int,
+        norm: Norm,
+        block: Literal["conv", "residual"] = "conv",
+    ) -> None:
         super().__init__()
         if fusion not in FUSION_KEYS:
             raise ValueError(f"unknown fusion {fusion!r}; expected one of {sorted(FUSION_KEYS)}")
@@ -49,12 +57,16 @@ class Stem3d(nn.Module):
             raise ValueError(f"stem_block must be 'conv' or 'residual', got {block!r}")
         half = channels // 2
         self.fusion = fusion
-        layer = ConvNormReLU if block == "conv" else BasicBlock3d
-        self.main = layer(main_channels, half, stride=2, norm=norm)
-        self.depth = layer(2, half, stride=2, norm=norm)
-        self.occupancy = None
-        if fusion == "hadamard":
-            self.occupancy = layer(1, half, stride=2, norm=norm)
+
+        def layer(c_in: int) -> nn.Module:
+            if block == "conv":
+                return ConvNormReLU(c_in, half, stride=2, norm=norm)
+            # the official stem's 1^3 stride-2 shortcuts have a bias (resnet_sparse.py)
+            return BasicBlock3d(c_in, half, stride=2, norm=norm, shortcut_bias=True)
+
+        self.main = layer(main_channels)
+        self.depth = layer(2)
+        self.occupancy = layer(1) if fusion == "hadamard" else None
 
     def forward(self, lifted: dict[str, Tensor | Field]) -> Tensor | Field:
         """lifted: the dict of docs/design.md (validated by ``Model3D``), volumes or stride-1
