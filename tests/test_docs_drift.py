@@ -176,13 +176,13 @@ QUOTES = [
     ),
     Quote(
         "README.md",
-        r"reach (\d+) %\s+thing mIoU and a depth error of ([\d.]+) m",
+        r"reach (\d+) % thing mIoU and a depth error of ([\d.]+) m",
         "RUN.md",
         readme_2d,
     ),
     Quote(
         "README.md",
-        rf"BU and BUOL\s+reach {N} and {N} PRQ",
+        rf"BU and BUOL reach {N} and {N} PRQ",
         "results/geometry/summary.csv",
         lambda: [f"{mean('geometry', r, 'prq'):.2f}" for r in ("bu_gtgeom", "buol_gtgeom")],
     ),
@@ -195,7 +195,7 @@ QUOTES = [
     ),
     Quote(
         R,
-        rf"thing mIoU of {N} / {N}\s+/ {N} % and a val depth error of {N} / {N} / {N} m",
+        rf"thing mIoU of {N} / {N} / {N} % and a val depth error of {N} / {N} / {N} m",
         "results/tables.md, RUN.md",
         lambda: miou_th() + depth_2d(),
     ),
@@ -205,7 +205,7 @@ QUOTES = [
     Quote(R, r"BU reaches (.+?) PRQ, BUOL (.+?); BUOL − BU is \+([\d.]+)", "geometry/", geometry),
     Quote(
         R,
-        rf"\(PRQ_st {N} against\s+{N}\)",
+        rf"\(PRQ_st {N} against {N}\)",
         "results/geometry/summary.csv",
         lambda: [f"{mean('geometry', r, 'prq_st'):.2f}" for r in ("bu_gtgeom", "buol_gtgeom")],
     ),
@@ -232,7 +232,7 @@ QUOTES = [
     ),
     Quote(
         D,
-        r"BU ([\d.]+ ±\s+[\d.]+), BUOL ([\d.]+ ± [\d.]+)",
+        r"BU ([\d.]+ ± [\d.]+), BUOL ([\d.]+ ± [\d.]+)",
         "results/depth_error/summary.csv",
         lambda: [pm("depth_error", r) for r in ("bu_err80", "buol_err80")],
     ),
@@ -240,8 +240,12 @@ QUOTES = [
 
 
 def quoted(q: Quote, root: Path = ROOT) -> list[str]:
-    """The numbers the page quotes (whitespace of a wrapped line folded to one space)."""
-    m = re.search(q.pattern, (root / q.page).read_text(), re.M | re.S)
+    """The numbers the page quotes. Prose patterns match the text with every run of whitespace
+    read as one space (lines wrap anywhere); table patterns (`^...`) match the lines as written."""
+    text = (root / q.page).read_text()
+    if not q.pattern.startswith("^"):
+        text = re.sub(r"\s+", " ", text)
+    m = re.search(q.pattern, text, re.M | re.S)
     assert m, f"{q.page}: the quote of {q.home} /{q.pattern[:50]}/ is gone; update this registry"
     return [re.sub(r"\s+", " ", g) for g in m.groups()]
 
