@@ -76,3 +76,25 @@ def test_relayouts_are_inverse_and_follow_me_offset_order(layout, buol_shape):
             w = t[:, :, a0, a1, a2]  # (out, in) or (in, out)
             expect = w.t() if layout == "me_kernel" else w
             torch.testing.assert_close(me[index], expect, rtol=0, atol=0)
+
+
+def test_paper_scale_model3d_maps_one_to_one_onto_the_table():
+    from buol.models.model3d import PAPER_SCALE, Model3D
+
+    model = Model3D(**PAPER_SCALE, center_head=True)
+    size = lambda *mods: sum(p.numel() for m in mods for p in m.parameters())  # noqa: E731
+    # the official bb3d (stem + ResNet-18) and bu3d (three predictors) parameter counts
+    assert size(model.stem, model.encoder) == BB3D
+    assert size(model.decoders, model.heads) == BU3D
+    state = {f"model.{k}": v for k, v in model.state_dict().items()}
+    rows = rows3d()
+    assert set(state) == {e.buol for e, _ in rows}  # no buffer, nothing missing or extra
+    for entry, shape in rows:
+        to_buol, to_official = LAYOUTS[entry.layout]
+        tensor = state[entry.buol]
+        official = to_official(tensor, torch.Size(shape))
+        assert tuple(official.shape) == shape, entry
+        assert torch.equal(to_buol(official, tensor.shape), tensor), entry
+    # control: without the official center3d head the table has keys the model lacks
+    plain = Model3D(**PAPER_SCALE).state_dict()
+    assert len(plain) == len(state) - 7
