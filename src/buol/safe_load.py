@@ -10,8 +10,10 @@ with ``weights_only=False`` anyway, for a file the user trusts.
 
 Weights-only loading is not enough by itself: a plain dict stored as hyperparameters is rebuilt
 into a model (the frozen 2D model of the 3D stage), and Hydra instantiates any ``_target_``
-nested in the keyword arguments it is given. :func:`check_model_spec` keeps a stored model spec
-to plain data without Hydra keys and to the class this run's config builds.
+nested in the keyword arguments it is given. :func:`check_model_spec` holds a stored model spec
+to the rule of all configuration buol did not compose (``buol.config_guard``): plain data
+without Hydra keys, no value naming a callable, and the class this run's config builds (one
+that a config file of buol names).
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from buol.config_guard import names_callable, project_targets
 
 log = logging.getLogger("buol")
 TRUST_OPTION = "trust_checkpoint=true"
@@ -103,7 +107,8 @@ def load_checkpoint(
 
 def check_plain(value: Any, source: str, where: str = "") -> None:
     """Raise naming ``source`` unless ``value`` is plain data (dicts with str keys, lists,
-    tuples, str / int / float / bool / None) without Hydra's ``_key_`` instructions."""
+    tuples, str / int / float / bool / None) without Hydra's ``_key_`` instructions and without
+    a string naming a callable (``buol.config_guard.names_callable``)."""
     if isinstance(value, dict):
         for key, item in value.items():
             if not isinstance(key, str) or (key.startswith("_") and key.endswith("_")):
@@ -117,6 +122,11 @@ def check_plain(value: Any, source: str, where: str = "") -> None:
             check_plain(item, source, f"{where}[{index}]")
     elif not isinstance(value, _PLAIN):
         raise CheckpointError(f"{source} stores a {type(value).__name__} at {where}")
+    elif names_callable(value):
+        raise CheckpointError(
+            f"{source} stores {value!r} at {where}, which names a callable: a checkpoint "
+            "cannot choose what gets built"
+        )
 
 
 def check_model_spec(stored: Any, expected: dict | None, source: str) -> None:
@@ -125,10 +135,11 @@ def check_model_spec(stored: Any, expected: dict | None, source: str) -> None:
     ``SPEC_MUST_MATCH`` settings of ``expected`` (this run's spec; None: any buol model)."""
     if not isinstance(stored, dict) or not isinstance(stored.get("target"), str):
         raise CheckpointError(f"{source} does not store a model spec with a 'target' class")
-    check_plain(stored, source)
-    if not stored["target"].startswith("buol."):
+    check_plain({k: v for k, v in stored.items() if k != "target"}, source)
+    if not stored["target"].startswith("buol.") or stored["target"] not in project_targets():
         raise CheckpointError(
-            f"{source} would build {stored['target']!r}: only buol's own models are rebuilt"
+            f"{source} would build {stored['target']!r}: only buol's own models (named by its "
+            "config files) are rebuilt"
         )
     if expected:
         keys = [k for k in SPEC_MUST_MATCH if k in stored or k in expected]

@@ -30,7 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from buol.atomic import file_lock, remove_stale_temps
 from buol.lit.stage2d import STAGE_KEY
-from buol.safe_load import CheckpointError, load_checkpoint
+from buol.safe_load import CheckpointError, check_model_spec, load_checkpoint
 
 log = logging.getLogger("buol")
 MODEL = "model2d.ckpt"
@@ -97,14 +97,21 @@ def claim(model: Path, timeout: float) -> Iterator[None]:
 
 def problem(model: Path) -> str | None:
     """Why the cached checkpoint cannot be used (None when it loads as a Stage2D checkpoint).
-    The cache follows the rule of every checkpoint (``buol.safe_load``), never trusted: a file
-    that needs more than weights-only unpickling is retrained."""
+    The lookup follows the rule of every checkpoint (``buol.safe_load``), never trusted: a file
+    that needs more than weights-only unpickling, or whose stored model spec could choose what
+    gets built (``check_model_spec``), is retrained."""
     try:
         ckpt = load_checkpoint(model, mmap=True)
     except (CheckpointError, OSError) as err:
         return f"it cannot be read ({type(err).__name__}: {err})"
     if not isinstance(ckpt, dict) or ckpt.get(STAGE_KEY) != "2d" or "state_dict" not in ckpt:
         return "it is not a Stage2D checkpoint"
+    hparams = ckpt.get("hyper_parameters")
+    try:
+        spec = hparams.get("model_config") if isinstance(hparams, dict) else None
+        check_model_spec(spec, None, f"cached 2D model {model}")
+    except CheckpointError as err:
+        return f"its stored model spec is refused ({err})"
     return None
 
 
