@@ -18,6 +18,7 @@ from pathlib import Path
 
 from ablations import paper
 from ablations.collect import as_list, collect, collect_2d
+from buol.config_guard import ConfigRefused
 
 METRICS = ("prq", "rsq", "rrq", "prq_th", "prq_st")
 
@@ -29,7 +30,7 @@ def stage2d_table(scores: dict[int, dict[str, float]]) -> list[str]:
     seeds = sorted(scores)
     keys = ["miou_th", "miou", *(f"iou/{c}" for c in paper.CATEGORIES)]
     lines = ["| 2D val | " + " | ".join(f"seed {s}" for s in seeds) + " |",
-             "|---|" + "---|" * len(seeds)]
+             "|---|" + "---|" * len(seeds)]  # fmt: skip
     for key in keys:
         cells = [f"{scores[s][key]:.1f}" if key in scores[s] else "–" for s in seeds]
         lines.append(f"| {key.removeprefix('iou/')} | " + " | ".join(cells) + " |")
@@ -146,7 +147,7 @@ def write_csvs(runs: dict, out: Path) -> None:
                     w.writerow(
                         [row, m, f"{s[0]:.4f}", f"{s[1]:.4f}", s[2],
                          paper.SUMMARY.get(row, {}).get(m, "")]
-                    )
+                    )  # fmt: skip
     with open(out / "per_category.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["row", "category", "mean", "std", "seeds", "paper"])
@@ -218,13 +219,15 @@ def diagnostic_sections(runs: dict) -> list[str]:
     for title, rows, claims in paper.DIAGNOSTICS:
         if any(r in runs for r in rows if r not in paper.SUMMARY):
             text += [f"## {title}", "", *summary_table(runs, rows, METRICS, "Method"), "",
-                     *orderings(runs, claims), ""]
+                     *orderings(runs, claims), ""]  # fmt: skip
     return text
 
 
-def render(sweeps: Path | list[Path], out: Path) -> str:
+def render(sweeps: Path | list[Path], out: Path, trust: bool = False) -> str:
+    """Write the tables and charts of ``sweeps`` into ``out``; ``trust``: read job configs
+    that ``buol.config_guard`` refuses (``ablations.collect``)."""
     sweeps = as_list(sweeps)
-    runs = collect(sweeps)
+    runs = collect(sweeps, trust)
     out.mkdir(parents=True, exist_ok=True)
     seeds = sorted({s for r in runs.values() for s in r})
     where = ", ".join(f"`{s}`" for s in sweeps)
@@ -237,7 +240,7 @@ def render(sweeps: Path | list[Path], out: Path) -> str:
     text = list(head)
     if any(r in runs for r in paper.VARIANT_ROWS + paper.ASSIGNMENT_ROWS):
         text += ["## The 2D stage (IoU in % on the val split, last validation)", "",
-                 *stage2d_table(collect_2d(sweeps)), ""]
+                 *stage2d_table(collect_2d(sweeps, trust)), ""]  # fmt: skip
         text += paper_sections(runs)
     text += diagnostic_sections(runs)  # after the paper's tables, which they help to read
     markdown = "\n".join(text)
@@ -290,9 +293,17 @@ def main(argv: list[str] | None = None) -> int:
         help="multirun folder(s), merged (default: newest under outputs/ablation)",
     )
     parser.add_argument("--out", type=Path, default=Path("ablations/results"))
+    parser.add_argument(
+        "--trust-run-config",
+        action="store_true",
+        help="read job configs that name a callable (only sweep folders you trust)",
+    )
     args = parser.parse_args(argv)
     sweeps = args.sweep or [latest_sweep(Path("outputs/ablation"))]
-    print(render(sweeps, args.out))
+    try:
+        print(render(sweeps, args.out, args.trust_run_config))
+    except ConfigRefused as err:  # one line naming the job's config file
+        raise SystemExit(f"error: {err}") from None
     return 0
 
 
