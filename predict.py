@@ -14,6 +14,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from buol.config_guard import ConfigRefused
 from buol.predict.config import checkpoint_option, with_run_overrides
 from buol.predict.run import predict, write_failures
 from buol.safe_load import CheckpointError
@@ -21,11 +22,13 @@ from buol.safe_load import CheckpointError
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="predict")
 def main(cfg: DictConfig) -> None:
-    ckpt = checkpoint_option(cfg)  # ckpt_path=, or its alias ckpt=
     try:
+        ckpt = checkpoint_option(cfg)  # ckpt_path=, or its alias ckpt=
         cfg = with_run_overrides(cfg, ckpt, "predict", list(HydraConfig.get().overrides.task))
         failures = predict(cfg)
-    except CheckpointError as err:  # the message names the file; no trace
+    # A missing file or a run folder whose config would choose what gets built: the message
+    # names the file (and the override); no trace.
+    except (CheckpointError, ConfigRefused, FileNotFoundError) as err:
         raise SystemExit(f"error: {err}") from None
     write_failures(cfg.out, failures)
     if failures:

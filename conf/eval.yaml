@@ -6,6 +6,8 @@ defaults:
 
 task_name: eval
 input: data
+# As for predict.py: true applies the run folder's overrides unchecked (a folder you trust).
+trust_run_config: false
 # Also write each frame's .npz (the format `python -m buol.evaluate` reads) into this folder.
 save_predictions: null
 meshes: false

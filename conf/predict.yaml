@@ -11,6 +11,10 @@ task_name: predict
 # ckpt_path= as for train.py and eval.py, ckpt= is its alias (older commands).
 ckpt_path: null
 ckpt: null
+# The run folder's overrides may select config options and set plain values, never a _target_,
+# _args_, _partial_, _recursive_ or _convert_, nor a value naming a callable (buol.config_guard);
+# true applies them unchecked: only for a run folder you trust.
+trust_run_config: false
 # An image file, a folder of images, or `data` for every frame of `split` of the data config.
 input: ???
 # Camera of the photos at their own size: 'intrinsics="fx,fy,cx,cy"' (pixels; quoted, or Hydra
