@@ -119,6 +119,12 @@ def results_gap() -> list[str]:
     return [g.lstrip("+") for g in gap[1:] + gap[:1]]
 
 
+def depth_gain() -> list[str]:
+    """BUOL - BU with the 10-epoch 2D models (wide10/), and each row's PRQ gain since."""
+    gains = [mean("", r, "prq") - mean("wide10", r, "prq") for r in ("bu", "buol")]
+    return [ordering("wide10", "occupancy-aware")[0].lstrip("+"), *(f"{g:.2f}" for g in gains)]
+
+
 def geometry() -> list[str]:
     gap = ordering("geometry", "BUOL > BU")[0].lstrip("+")
     return [pm("geometry", "bu_gtgeom"), pm("geometry", "buol_gtgeom"), gap]
@@ -200,6 +206,12 @@ QUOTES = [
         lambda: miou_th() + depth_2d(),
     ),
     Quote(R, rf"\+{N} / \+{N} / \+{N} PRQ, mean \+{N} \(paper", "results/tables.md", results_gap),
+    Quote(
+        R,
+        rf"\(`wide10/`\) it was \+{N}; BU gained {N} PRQ from the better depth, BUOL {F}",
+        "wide10/tables.md, summary.csv",
+        depth_gain,
+    ),
     Quote(R, rf"PRQ_st {SEEDS} \(the floor", "runs.csv", lambda: seed_gaps("buol", "bu", "prq_st")),
     Quote(R, rf"PRQ_th {SEEDS} \(paper", "runs.csv", lambda: seed_gaps("buol", "bu", "prq_th")),
     Quote(R, r"BU reaches (.+?) PRQ, BUOL (.+?); BUOL − BU is \+([\d.]+)", "geometry/", geometry),
