@@ -1,8 +1,9 @@
-"""``python -m buol.official convert SRC --dataset front3d|matterport --out DST``.
+"""``python -m buol.official convert SRC --dataset front3d|matterport --out DST [OVERRIDE ...]``.
 
 Reads a released BUOL file (``front3d.pth`` / ``matterport3d.pth``) strictly and weights-only
 and writes a buol 3D checkpoint of ``experiment=<dataset>_paper`` that ``predict.py`` and
-``eval.py`` take as ``ckpt_path=``. ``export`` writes a buol 3D checkpoint in the released layout
+``eval.py`` take as ``ckpt_path=`` (Hydra overrides after it, such as ``data.num_planes=128``,
+change that config). ``export`` writes a buol 3D checkpoint in the released layout
 (the inverse, used by the round-trip test). Errors are one line, exit status 2.
 """
 
@@ -32,13 +33,15 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def convert(src: Path, dataset: str, out: Path) -> Path:
-    """Released file ``src`` -> buol 3D checkpoint ``out`` (``experiment=<dataset>_paper``)."""
+def convert(src: Path, dataset: str, out: Path, overrides: list[str] | None = None) -> Path:
+    """Released file ``src`` -> buol 3D checkpoint ``out`` (``experiment=<dataset>_paper``
+    with ``overrides``)."""
     from buol.official.build import stage3d_from_released
     from buol.official.reader import read_released
 
     released = read_released(src, option="SRC")
-    module = stage3d_from_released(released, compose_experiment(dataset), f"SRC={src}")
+    module = stage3d_from_released(released, compose_experiment(dataset, overrides),
+                                    f"SRC={src}")  # fmt: skip
     return save_converted(module, out)
 
 
@@ -56,10 +59,14 @@ def export(src: Path, out: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args, overrides = parser.parse_known_args(argv)  # KEY=VALUE Hydra overrides (convert)
+    bad = [o for o in overrides if "=" not in o or o.startswith("-") or args.command != "convert"]
+    if bad:
+        parser.error(f"unrecognized arguments: {' '.join(bad)}")
     try:
         if args.command == "convert":
-            path = convert(args.src, args.dataset, args.out)
+            path = convert(args.src, args.dataset, args.out, overrides)
         else:
             path = export(args.src, args.out)
     except (CheckpointError, FileNotFoundError, KeyError) as err:

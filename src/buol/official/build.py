@@ -23,6 +23,8 @@ from buol.official.reader import OfficialWeightsError, official_table, to_buol
 
 # --dataset of the converter -> the experiment config holding that dataset's settings.
 EXPERIMENTS = {"front3d": "front3d_paper", "matterport": "matterport_paper"}
+# Marks a converted checkpoint: predict.py / eval.py then run it as the released file.
+OFFICIAL_KEY = "buol_official_weights"
 HINT = "the released weights need experiment=front3d_paper or experiment=matterport_paper"
 
 
@@ -78,6 +80,7 @@ def converted_checkpoint(module) -> dict:
         "state_dict": {k: v.detach().clone() for k, v in module.state_dict().items()},
         "hyper_parameters": hparams,
         STAGE_KEY: "3d",
+        OFFICIAL_KEY: True,
     }
 
 

@@ -17,7 +17,7 @@ from torch import Tensor
 
 from buol.lit.frozen2d import model_spec
 from buol.lit.stage2d import STAGE_KEY
-from buol.official.build import stage3d_from_released
+from buol.official.build import OFFICIAL_KEY, stage3d_from_released
 from buol.official.reader import is_released, unwrap
 from buol.safe_load import CheckpointError, check_choices, load_checkpoint
 
@@ -77,6 +77,7 @@ def load_stage3d(path: str | Path, cfg: DictConfig):
         raise CheckpointError(
             f"ckpt={path} does not fit model={cfg.model.name} with this data config: {err}"
         ) from err
+    module.official_weights = bool(ckpt.get(OFFICIAL_KEY))  # python -m buol.official convert
     return module.eval()
 
 

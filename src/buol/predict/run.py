@@ -9,7 +9,7 @@ from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader, Subset
 from tqdm import tqdm
 
@@ -24,6 +24,7 @@ from buol.predict.outputs2d import save_2d
 from buol.report import format_table
 
 log = logging.getLogger("buol.predict")
+DEFAULT_PRECISION = "${buol.precision:}"  # conf/trainer/default.yaml: the machine's choice
 
 
 def predict(cfg: DictConfig) -> list[tuple[str, str]]:
@@ -78,8 +79,10 @@ def evaluate_checkpoint(cfg: DictConfig) -> dict[str, float]:
 def _ckpt(cfg: DictConfig) -> str:
     path = checkpoint_option(cfg)
     if not path:
-        raise InputError("ckpt_path=PATH (or its alias ckpt=PATH) is required: a 3D-stage "
-                         "checkpoint (a run's model3d.ckpt)")
+        raise InputError(
+            "ckpt_path=PATH (or its alias ckpt=PATH) is required: a 3D-stage "
+            "checkpoint (a run's model3d.ckpt)"
+        )
     return path
 
 
@@ -100,6 +103,15 @@ def resolve_fit(cfg: DictConfig, module) -> str:
     if fit is None:
         return "official" if getattr(module, "official_weights", False) else "crop"
     return str(fit)
+
+
+def resolve_precision(cfg: DictConfig, module) -> str:
+    """``cfg.trainer.precision``; for a released BUOL file left at the machine's default
+    (``${buol.precision:}``) ``32-true``, as the official network computes in float32."""
+    raw = OmegaConf.to_container(cfg.trainer, resolve=False).get("precision")
+    if getattr(module, "official_weights", False) and raw == DEFAULT_PRECISION:
+        return "32-true"
+    return str(cfg.trainer.precision)
 
 
 def _predict_images(cfg: DictConfig, module, files: list[Path], out: Path) -> list:
@@ -126,7 +138,7 @@ def _predict_images(cfg: DictConfig, module, files: list[Path], out: Path) -> li
             continue
         image = torch.stack([torch.from_numpy(r[2].image).permute(2, 0, 1) for r in ready])
         intrinsic = torch.stack([r[3] for r in ready]).to(device)
-        with autocast(cfg.trainer.precision, device):
+        with autocast(resolve_precision(cfg, module), device):
             result = infer(module, image.float().div(255).to(device), intrinsic)
         for b, (path, camera, prepared, _, grid) in enumerate(ready):
             meta = {"input": str(path), "checkpoint": _ckpt(cfg), "model": cfg.model.name,
@@ -153,7 +165,7 @@ def _predict_split(cfg: DictConfig, module, out: Path, metric=None, write: bool 
         if module is None:  # export_gt: the targets the 3D stage trains and is tested on
             result = _ground_truth(batch)
         else:
-            with autocast(cfg.trainer.precision, device):
+            with autocast(resolve_precision(cfg, module), device):
                 inputs = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
                 result = infer(module, inputs["image"], inputs["intrinsic"], inputs)
             if metric is not None:  # outside autocast, as in Stage3D._eval_step
