@@ -5,6 +5,7 @@ Usage:
         [--bf16]
     OMP_NUM_THREADS=2 python benchmarks/model3d.py --paper --grid 128 256 [--batch 1]
     OMP_NUM_THREADS=1 python benchmarks/model3d.py --compare paths [--bf16] [--steps 4]
+    python benchmarks/model3d.py --compare before-after --before /tmp/wt54 [--steps 5] [--bf16]
 
 Default: a 3D training step (Model3D + Loss3D forward, backward, Adam step) at the CPU default
 (64^3, ``conf`` widths) on the first test frames of the default benchmark, lifted from their
@@ -20,6 +21,10 @@ rule of ``PAIR_MIN_ROWS`` whatever the dtype, against "im2col" everywhere. The a
 step by step on one model (learning rate 0, so both see the same weights); the last line is
 ``ratio <per-offset / im2col step time>`` of the last variant.
 
+``--compare before-after``: this checkout's CPU-default 3D step against the one of an earlier
+checkout (``--before DIR``, a ``git worktree add``), one worker process and thread each,
+alternated on the same inputs (``model3d_before_after.py``, which says what it prints).
+
 ``--paper``: the paper's widths (``PAPER_SCALE``) at 128^3 / 256^3 on a box room with BUOL's
 lifting band (``synthetic_sample``): one training forward + backward per backend (dense only
 below 256^3: it takes more than 10 minutes there), its time and activation memory per sample.
@@ -31,6 +36,7 @@ import argparse
 import os
 import resource
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -133,25 +139,33 @@ def default_scale(args) -> None:
         med = {b: statistics.median(t) for b, t in times.items()}
         counts = runs["sparse"][0].sites(lifted).counts()
         ratio = med["dense"] / med["sparse"]
-        print(f"{variant}: {args.batch} test frames, grid 64^3, bf16 {args.bf16}, threads "
-              f"{torch.get_num_threads()}, load average {os.getloadavg()[0]:.1f}\n"
-              f"  sites per frame: lifted {int(lifted['mask'].sum()) / args.batch:,.0f}, "
-              f"{per_frame(counts, args.batch)}\n"
-              + "".join(f"  {b}: {med[b]:.2f} s per step (steps "
-                        f"{[round(t, 2) for t in times[b]]}), activations "
-                        f"{saved[b] / 2**20 / args.batch:.0f} MiB per sample\n"
-                        for b in runs)
-              + f"  speedup {variant} {ratio:.2f}")
+        print(
+            f"{variant}: {args.batch} test frames, grid 64^3, bf16 {args.bf16}, threads "
+            f"{torch.get_num_threads()}, load average {os.getloadavg()[0]:.1f}\n"
+            f"  sites per frame: lifted {int(lifted['mask'].sum()) / args.batch:,.0f}, "
+            f"{per_frame(counts, args.batch)}\n"
+            + "".join(
+                f"  {b}: {med[b]:.2f} s per step (steps "
+                f"{[round(t, 2) for t in times[b]]}), activations "
+                f"{saved[b] / 2**20 / args.batch:.0f} MiB per sample\n"
+                for b in runs
+            )
+            + f"  speedup {variant} {ratio:.2f}"
+        )
     print(f"peak RSS {peak_rss_mib():.0f} MiB")
     print(f"speedup {ratio:.2f}")
 
 
 def compare_paths(args) -> None:
     if torch.get_num_threads() > sparse3d_conv.PAIR_MAX_THREADS:
-        raise SystemExit(f"--compare paths needs OMP_NUM_THREADS={sparse3d_conv.PAIR_MAX_THREADS}"
-                         f" (use_pairs never picks the per-offset path with more threads)")
-    arms = {"per-offset": (torch.float32, torch.float64, torch.bfloat16, torch.float16),
-            "im2col": ()}  # the dtypes sparse3d_conv.PAIR_DTYPES admits in each arm
+        raise SystemExit(
+            f"--compare paths needs OMP_NUM_THREADS={sparse3d_conv.PAIR_MAX_THREADS}"
+            f" (use_pairs never picks the per-offset path with more threads)"
+        )
+    arms = {
+        "per-offset": (torch.float32, torch.float64, torch.bfloat16, torch.float16),
+        "im2col": (),
+    }  # the dtypes sparse3d_conv.PAIR_DTYPES admits in each arm
     autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16)
     ratio = None
     for variant in args.variants:
@@ -169,10 +183,15 @@ def compare_paths(args) -> None:
                     times[arm].append(time.perf_counter() - start)
         med = {arm: statistics.median(t) for arm, t in times.items()}
         ratio = med["per-offset"] / med["im2col"]
-        print(f"{variant}: {args.batch} test frames, bf16 {args.bf16}, one thread, load average "
-              f"{os.getloadavg()[0]:.1f}: " + ", ".join(
-                  f"{arm} {med[arm]:.3f} s per step ({[round(t, 2) for t in times[arm]]})"
-                  for arm in arms) + f"; per-offset / im2col {ratio:.2f}")
+        print(
+            f"{variant}: {args.batch} test frames, bf16 {args.bf16}, one thread, load average "
+            f"{os.getloadavg()[0]:.1f}: "
+            + ", ".join(
+                f"{arm} {med[arm]:.3f} s per step ({[round(t, 2) for t in times[arm]]})"
+                for arm in arms
+            )
+            + f"; per-offset / im2col {ratio:.2f}"
+        )
     print(f"ratio {ratio:.2f}")
 
 
@@ -194,16 +213,20 @@ def paper_scale(args) -> None:
             forward = time.perf_counter() - start
             loss.backward()
             times[backend] = forward
-            print(f"{grid}^3 paper widths, {backend}: forward {forward:.1f} s, forward + "
-                  f"backward {time.perf_counter() - start:.1f} s, activations "
-                  f"{saved.total / 2**30 / args.batch:.2f} GiB per sample (bf16 {args.bf16})")
+            print(
+                f"{grid}^3 paper widths, {backend}: forward {forward:.1f} s, forward + "
+                f"backward {time.perf_counter() - start:.1f} s, activations "
+                f"{saved.total / 2**30 / args.batch:.2f} GiB per sample (bf16 {args.bf16})"
+            )
             del model, loss, saved
         if backends == ("sparse",):
             print(f"{grid}^3 dense: not run (more than 10 minutes on 2 cores; --dense-256)")
         counts = Model3D(**PAPER_SCALE, backend="sparse").sites(lifted).counts()
-        print(f"{grid}^3 sites per frame: lifted {int(lifted['mask'].sum()) / args.batch:,.0f} "
-              f"({100 * lifted['mask'].float().mean():.2f} % of the grid), "
-              f"{per_frame(counts, args.batch)}")
+        print(
+            f"{grid}^3 sites per frame: lifted {int(lifted['mask'].sum()) / args.batch:,.0f} "
+            f"({100 * lifted['mask'].float().mean():.2f} % of the grid), "
+            f"{per_frame(counts, args.batch)}"
+        )
         if "dense" in times:
             print(f"{grid}^3 speedup (forward) {times['dense'] / times['sparse']:.2f}")
     print(f"peak RSS {peak_rss_mib():.0f} MiB")
@@ -219,9 +242,22 @@ def main() -> None:
     parser.add_argument("--paper", action="store_true", help="paper widths at --grid")
     parser.add_argument("--grid", type=int, nargs="+", default=[128, 256])
     parser.add_argument("--dense-256", action="store_true", help="also run dense at 256^3")
-    parser.add_argument("--compare", choices=["backends", "paths"], default="backends",
-                        help="dense vs sparse (default) or the sparse convolution paths")
+    parser.add_argument(
+        "--compare",
+        choices=["backends", "paths", "before-after"],
+        default="backends",
+        help="dense vs sparse (default), the sparse "
+        "convolution paths, or this checkout against --before",
+    )
+    parser.add_argument("--before", help="--compare before-after: the earlier checkout")
     args = parser.parse_args()
+    if args.compare == "before-after":
+        from model3d_before_after import main as before_after
+
+        sys.argv = [sys.argv[0], "--before", str(args.before), "--root", args.root,
+                    "--batch", str(args.batch or 8), "--steps", str(args.steps),
+                    *(["--bf16"] if args.bf16 else []), "--variants", *args.variants]  # fmt: skip
+        return before_after()
     args.batch = args.batch or (1 if args.paper else 8)
     torch.set_flush_denormal(True)  # as buol.pipeline.run does
     if args.paper:
