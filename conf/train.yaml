@@ -32,7 +32,8 @@ ckpt_path: null
 # running code: a file that needs any other object than tensors and plain data is refused.
 # true loads such a file anyway (torch.load weights_only=False): only for a file you trust.
 trust_checkpoint: false
-# Reuse a cached 2D checkpoint trained with the same 2D config, data and seed.
+# Reuse a cached 2D checkpoint trained with the same 2D model config, data, seed, 2D budget
+# and trainer config, precision included (buol.stage2d_cache.stage2d_key).
 cache_2d: true
 # Seconds a run waits for another run training the same 2D model (it then reuses that model).
 cache_2d_lock_timeout: 86400

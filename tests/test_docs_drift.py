@@ -8,6 +8,9 @@ recomputes those numbers from their home at the precision quoted. A quote rewrit
 expression no longer matches fails too, naming the page: the registry moves with the prose.
 `test_every_mean_and_std_is_a_committed_one` is the net under the registry: every "m ± s" of the
 pages must stand in some committed `tables.md`.
+
+After a sweep re-runs, update the numbers in the pages until this file passes; a QUOTES entry
+changes only when the sentence around its numbers does.
 """
 
 from __future__ import annotations
@@ -290,9 +293,12 @@ def test_every_mean_and_std_is_a_committed_one():
 
 
 def test_a_drifted_copy_fails(tmp_path):
-    """Control: the README with BUOL's PRQ changed by 0.04 no longer matches summary.csv."""
+    """Control: the README with BUOL's PRQ cell moved by 0.04 no longer matches summary.csv."""
     readme = (ROOT / "README.md").read_text()
-    assert readme.count("**33.32 ± 1.19**") == 1
-    (tmp_path / "README.md").write_text(readme.replace("**33.32 ± 1.19**", "**33.36 ± 1.19**"))
-    assert "33.36 ± 1.19" in quoted(QUOTES[0], tmp_path)
+    cell = f"**{pm('', 'buol')}**"  # whatever the committed mean and std are
+    assert readme.count(cell) == 1
+    value, std = pm("", "buol").split(" ± ")
+    drifted = f"**{float(value) + 0.04:.2f} ± {std}**"
+    (tmp_path / "README.md").write_text(readme.replace(cell, drifted))
+    assert drifted.strip("*") in quoted(QUOTES[0], tmp_path)
     assert quoted(QUOTES[0], tmp_path) != QUOTES[0].expected() == quoted(QUOTES[0])
