@@ -28,6 +28,10 @@ stage: all
 ckpt_2d: null
 # Resume an interrupted run from a Lightning checkpoint of either stage (detected from the file).
 ckpt_path: null
+# A released BUOL file (front3d.pth) to start the 3D stage from, as the official Matterport3D
+# model starts from the 3D-Front one: its frozen 2D model and its 3D weights (no 2D stage;
+# experiment=front3d_paper or matterport_paper; buol.official.init).
+init_3d: null
 # Checkpoints (ckpt_path, ckpt_2d; predict.py ckpt= and eval.py too) are unpickled without
 # running code: a file that needs any other object than tensors and plain data is refused.
 # true loads such a file anyway (torch.load weights_only=False): only for a file you trust.

@@ -28,6 +28,7 @@ from buol.data.datamodule import SPLITS
 from buol.lit.frozen2d import model_spec
 from buol.lit.stage2d import STAGE_KEY
 from buol.lit.variants import check_variant
+from buol.official.init import frozen_2d_kwargs, init_path, load_released
 from buol.report import write_run_summary
 from buol.safe_load import check_choices, check_model_spec, load_checkpoint
 from buol.stage2d_cache import stage2d_key  # noqa: F401 - public name of this module before
@@ -178,6 +179,8 @@ def train_2d(cfg: DictConfig, datamodule, output_dir: Path) -> Path | None:
     if stage == "3d" and not cfg.ckpt_2d:
         log.info("resuming the 3D stage from %s with the 2D model it holds", cfg.ckpt_path)
         return None
+    if init_path(cfg):  # a released BUOL file holds the frozen 2D model (buol.official.init)
+        return None
     if cfg.ckpt_2d:
         if stage == "2d":
             raise ValueError(
@@ -217,6 +220,8 @@ def _frozen_2d(cfg: DictConfig, ckpt_2d: Path | None) -> dict:
     """Where Stage3D gets its frozen 2D model: a Stage2D checkpoint, or the config stored in the
     Stage3D checkpoint being resumed (whose weights Lightning then restores)."""
     expected = model_spec(_container(cfg.model.stage2d.model))
+    if ckpt_2d is None and init_path(cfg):
+        return frozen_2d_kwargs(cfg)
     if ckpt_2d is not None:
         return {"model2d_checkpoint": str(ckpt_2d), "expected_model2d": expected,
                 "trust_checkpoint": _trusted(cfg)}  # fmt: skip
@@ -237,6 +242,8 @@ def train_3d(
     # A stored 2D config reaches Stage3D as plain data, which checks it against this run's;
     # given to Hydra, a `_target_` nested in it would be instantiated.
     module = hydra.utils.instantiate(cfg.model.stage3d, _partial_=True)(**_frozen_2d(cfg, ckpt_2d))
+    if init_path(cfg):  # train.py init_3d=PATH: every 2D and 3D tensor of a released file
+        load_released(module, init_path(cfg), trust=_trusted(cfg))
     loggers = _loggers(cfg, "3d")
     trainer = _trainer(cfg, "3d", output_dir, loggers, datamodule)
     _fit(trainer, module, datamodule, _resume_path(cfg, "3d", output_dir))
