@@ -29,6 +29,7 @@ from ablations.collect import collect, collect_2d
 from buol import stage2d_cache
 from buol.config_guard import ConfigRefused, names_callable
 from buol.pipeline import run
+from buol.predict import config as predict_config
 from buol.predict.config import check_run_overrides
 from buol.safe_load import CheckpointError, check_model_spec
 
@@ -189,6 +190,18 @@ def test_every_way_to_change_what_gets_built_is_refused(found, named, why):
     with pytest.raises(ConfigRefused) as err:
         _compose_checked(found)
     assert f"the override {found[named]!r}" in str(err.value) and why in str(err.value)
+
+
+def test_the_composed_config_is_checked_when_a_group_option_slips_through(tmp_path, monkeypatch):
+    """The second guard: with the option-file check off, a group option outside conf/ is still
+    refused by the composed config and named (found by leaving each override out in turn)."""
+    lines, marker = smuggle(tmp_path, "builtins.open", "group")
+    plain = lambda o, path, dirs: o.package is None and not o.is_delete()  # noqa: E731
+    monkeypatch.setattr(predict_config, "_selection", plain)
+    with pytest.raises(ConfigRefused) as err:
+        _compose_checked(["model.stage3d.oracle2d=true", *lines])
+    assert f"the override {lines[0]!r} sets model.stage3d.evil._target_" in str(err.value)
+    assert not marker.exists()
 
 
 def test_names_callable_imports_nothing():

@@ -90,19 +90,31 @@ def _selection(override: Override, path: Path, dirs: list[Path]) -> bool:
     return override.package is None and not override.is_delete()
 
 
-def _culprit(path: str, candidates: list[Override], config_name: str, base: list[str]) -> str:
-    """The run override that causes the problem at ``path``: the one whose key or package
-    leads to it, else the one that causes it alone."""
-    for override in candidates:
+def _culprit(
+    where: str,
+    parsed: list[Override],
+    plain: list[bool],
+    run: tuple[str, list[str], frozenset[str]],
+) -> str:
+    """The run override that causes the problem at ``where``: a non-selection whose key or
+    package leads to it, else the one without which the problem goes (each left out in turn;
+    ``plain``: which of ``parsed`` are plain group selections; ``run``: the config name, the
+    command line's overrides and the allowed targets)."""
+    config_name, cmd, allowed = run
+    for override, selects in zip(parsed, plain):
         for key in (override.key_or_group, override.package):
-            if key and (path.startswith(key) or key.startswith(path)):
+            if not selects and key and (where.startswith(key) or key.startswith(where)):
                 return override.input_line
-    for override in candidates:
-        alone = compose(config_name, overrides=[*base, override.input_line])
-        if any(p == path for p, _ in problems(alone, compose(config_name, overrides=base),
-                                              project_targets())):  # fmt: skip
-            return override.input_line
-    return ", ".join(o.input_line for o in candidates)
+    for skip in sorted(range(len(parsed)), key=lambda i: plain[i]):  # non-selections first
+        rest = [(o.input_line, p) for i, (o, p) in enumerate(zip(parsed, plain)) if i != skip]
+        try:
+            full = compose(config_name, overrides=[*(line for line, _ in rest), *cmd])
+            base = compose(config_name, overrides=[*(line for line, p in rest if p), *cmd])
+        except Exception:  # noqa: BLE001 - the others do not compose without it
+            continue
+        if all(p != where for p, _ in problems(full, base, allowed)):
+            return parsed[skip].input_line
+    return ", ".join(o.input_line for o in parsed)
 
 
 def check_run_overrides(
@@ -121,14 +133,14 @@ def check_run_overrides(
         except Exception as err:  # noqa: BLE001 - Hydra's grammar errors span several lines
             raise _refusal(path, line, f"is not a Hydra override ({type(err).__name__})") from None
     selects = [_selection(o, path, dirs) for o in parsed]
-    others = [o for o, plain in zip(parsed, selects) if not plain]
     base = [*(o.input_line for o, plain in zip(parsed, selects) if plain), *overrides]
     full = compose(config_name, overrides=[*found, *overrides])
     allowed = project_targets() | targets_of(cfg)
     found_problems = problems(full, compose(config_name, overrides=base), allowed)
     if found_problems:
         where, what = found_problems[0]
-        raise _refusal(path, _culprit(where, others, config_name, base), what)
+        culprit = _culprit(where, parsed, selects, (config_name, overrides, allowed))
+        raise _refusal(path, culprit, what)
     return full
 
 
