@@ -72,11 +72,44 @@ def test_bad_arguments_are_named():
         Outputs2DMemo(max_bytes=2**20).outputs(FRAMES[:2], IMAGES[:3], CountingModel())
 
 
-def test_two_3d_epochs_train_the_same_model_with_or_without_the_memo(tmp_path, data_root):  # noqa: F811
+def count_3d_training_forwards(monkeypatch) -> dict[int, list[int]]:
+    """Patch the frozen 2D model (``Model2D.forward``) to count its forwards during the 3D
+    stage's training steps: {3D epoch: [batch size of each forward]}. The 2D stage's own
+    training and the 3D validation / test forwards are not counted."""
+    from buol.lit.stage3d import Stage3D
+    from buol.models.model2d import Model2D
+
+    forwards: dict[int, list[int]] = {}
+    epoch: list[int] = []  # the 3D epoch while a Stage3D training step runs, else empty
+    forward, training_step = Model2D.forward, Stage3D.training_step
+
+    def counted_forward(self, image):
+        if epoch:
+            forwards.setdefault(epoch[0], []).append(image.shape[0])
+        return forward(self, image)
+
+    def marked_training_step(self, batch, batch_idx):
+        epoch.append(self.current_epoch)
+        try:
+            return training_step(self, batch, batch_idx)
+        finally:
+            epoch.pop()
+
+    monkeypatch.setattr(Model2D, "forward", counted_forward)
+    monkeypatch.setattr(Stage3D, "training_step", marked_training_step)
+    return forwards
+
+
+def test_two_3d_epochs_train_the_same_model_with_or_without_the_memo(
+    tmp_path,
+    data_root,  # noqa: F811
+    monkeypatch,
+):
     """End to end on the tiny benchmark, two 3D epochs of 3 shuffled batches: a run that trains
     the 2D model and recomputes its outputs, then one that takes the same model from the cache
     and keeps its outputs, end with the same 3D weights and test metrics (BU: a tiny BUOL run on
-    a one-step 2D model lifts nothing, so its weights would not move)."""
+    a one-step 2D model lifts nothing, so its weights would not move). Counted, the memo run's
+    second epoch makes no 2D forward; without the memo it makes one per batch."""
     common = ["model=bu", "trainer.limit_val_batches=1", "budget.stage2d.max_epochs=1",
               "trainer.limit_train_batches=1", "budget.stage3d.max_epochs=2",
               "budget.stage3d.limit_test_batches=1",
@@ -86,7 +119,12 @@ def test_two_3d_epochs_train_the_same_model_with_or_without_the_memo(tmp_path, d
         cfg = tiny_config(
             tmp_path / str(gb), data_root, *common, f"model.stage3d.outputs2d_memory_gb={gb}"
         )
-        run(cfg)
+        with monkeypatch.context() as patch:
+            forwards = count_3d_training_forwards(patch)
+            run(cfg)
+        # 6 training frames in batches of 2: 3 forwards in the first epoch; in the second,
+        # 3 again without the memo, none with it (every frame's outputs are kept)
+        assert forwards == ({0: [2, 2, 2], 1: [2, 2, 2]} if gb == 0 else {0: [2, 2, 2]}), gb
         folder = tmp_path / str(gb) / "run"
         assert_3d_stage_learned(folder)
         state = torch.load(folder / "model3d.ckpt", map_location="cpu", weights_only=False)
