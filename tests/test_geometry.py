@@ -119,23 +119,51 @@ def _frustum_volume(k: Intrinsics, near: float, far: float) -> float:
     return (k.width / k.fx) * (k.height / k.fy) * (far**3 - near**3) / 3.0
 
 
+def _lattice(grid: FrustumGrid) -> tuple[np.ndarray, float]:
+    """Where the masked voxel centres sit: ((3,) offset of the lowest centre from the frustum
+    box's corner in voxels (0.5: the cells start on the corner), the masked volume / the analytic
+    volume of the pyramid between the outermost planes' cell faces (z_min - s/2, z_max + s/2))."""
+    s = grid.voxel_size
+    xyz = grid.voxel_to_camera(grid.voxel_coordinates(grid.projection.voxel)).numpy()
+    lo = xyz.min(0)
+    k = grid.intrinsics
+    corner = np.array([-k.cx * grid.depth_max / k.fx, -k.cy * grid.depth_max / k.fy,
+                       grid.depth_min])  # fmt: skip
+    volume = grid.frustum_mask().sum().item() * s**3
+    cells = _frustum_volume(k, lo[2] - s / 2, xyz[:, 2].max() + s / 2)
+    return (lo - corner) / s, volume / cells
+
+
+# Offsets of the lowest centre from the box corner (x, y, z), voxels: the un-floored padding
+# (G - box) / 2 of the official centre formula puts the cells on the corner (0.5) where it is
+# a half-integer (x at 256^3: 12.5; z: 8.5 and 34.5) and half a voxel off it (1.0) elsewhere.
+LATTICE = {64: (1.0, 1.0, 0.5), 256: (0.5, 1.0, 0.5)}
+
+
 @pytest.mark.parametrize("grid_size", [64, 256])
 def test_grid_covers_the_same_frustum(grid_size):
     """The 64^3 grid of 12 cm voxels and the 256^3 grid of 3 cm voxels hold the same metric
-    frustum: same box corner in metres, and the masked voxels' volume matches the analytic
-    frustum volume (71.98 m^3) within 3 % (measured 72.34 m^3 at 256^3, 73.46 m^3 at 64^3)."""
+    frustum: the masked voxels' volume is the pyramid between the outermost planes' cell faces
+    within 0.1 % (measured 0.04 % at 64^3, 0.003 % at 256^3) and the analytic frustum
+    (71.98 m^3) within 2.1 % / 0.6 % (measured 73.46 / 72.34 m^3: at 64^3 the last plane's cells
+    end at 6.04 m); the centres sit on the lattice of the official centre formula, to 1e-9
+    voxel. A grid shifted by half a voxel fails both."""
     grid, paper = scaled_grid(LIFT, grid_size), paper_grid(LIFT)
     np.testing.assert_allclose(grid.box_min * grid.voxel_size, paper.box_min * paper.voxel_size)
+    offsets, ratio = _lattice(grid)
+    np.testing.assert_allclose(offsets, LATTICE[grid_size], atol=1e-9)
+    assert ratio == pytest.approx(1.0, abs=1e-3)
     volume = grid.frustum_mask().sum().item() * grid.voxel_size**3
-    assert volume == pytest.approx(_frustum_volume(LIFT, 0.4, 6.0), rel=0.03)
+    analytic = _frustum_volume(LIFT, 0.4, 6.0)
+    assert 1.0 < volume / analytic < {64: 1.021, 256: 1.006}[grid_size]
     xyz = grid.voxel_to_camera(grid.voxel_coordinates(grid.projection.voxel))
-    lo, hi = xyz.min(0).values, xyz.max(0).values
-    assert lo[2] >= 0.4 and hi[2] <= 6.0
-    # Voxel centres reach the image edges (u = 0 and u = W) at 6 m to within one voxel (at 64^3
-    # the lattice puts the outermost column exactly on u = 0 but just beyond 6 m: one voxel off).
-    tol = 1.01 * grid.voxel_size
-    assert lo[0] == pytest.approx(-LIFT.cx * 6.0 / LIFT.fx, abs=tol)
-    assert hi[0] == pytest.approx((LIFT.width - LIFT.cx) * 6.0 / LIFT.fx, abs=tol)
+    assert xyz[:, 2].min() >= 0.4 and xyz[:, 2].max() <= 6.0
+    # Control: the same grid with every centre half a voxel further along each axis.
+    shifted = scaled_grid(LIFT, grid_size)
+    shifted.__dict__["centre"] = grid.centre + 0.5  # the cached_property, overridden
+    offsets, ratio = _lattice(shifted)
+    assert np.abs(offsets - LATTICE[grid_size]).min() > 0.49
+    assert not 1.0 < shifted.frustum_mask().sum().item() * grid.voxel_size**3 / analytic < 1.021
 
 
 def _one_voxel_band(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

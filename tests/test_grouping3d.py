@@ -107,8 +107,9 @@ def test_category_without_center_drop_or_single_instance():
     semantic[3:6, 11:14, 12:15] = SOFA  # no sofa center
     dropped, instance = group_by_2d_centers(semantic, offset, centers, classes, grid=GRID)
     assert (dropped[3:6, 11:14, 12:15] == 0).all() and (instance[3:6, 11:14, 12:15] == 0).all()
-    kept, instance = group_by_2d_centers(semantic, offset, centers, classes, grid=GRID,
-                                         fallback="single_instance")
+    kept, instance = group_by_2d_centers(
+        semantic, offset, centers, classes, grid=GRID, fallback="single_instance"
+    )
     sofa_ids = instance[3:6, 11:14, 12:15].unique()
     assert (kept[3:6, 11:14, 12:15] == SOFA).all() and len(sofa_ids) == 1 and sofa_ids[0] > 3
     with pytest.raises(ValueError, match="fallback"):
@@ -118,7 +119,9 @@ def test_category_without_center_drop_or_single_instance():
 def _naive_peaks(heat: np.ndarray, threshold: float, kernel: int) -> set[tuple[int, int, int]]:
     r, peaks = kernel // 2, set()
     for i, j, k in itertools.product(*(range(n) for n in heat.shape)):
-        window = heat[max(i - r, 0):i + r + 1, max(j - r, 0):j + r + 1, max(k - r, 0):k + r + 1]
+        window = heat[
+            max(i - r, 0) : i + r + 1, max(j - r, 0) : j + r + 1, max(k - r, 0) : k + r + 1
+        ]
         if heat[i, j, k] > threshold and heat[i, j, k] == window.max():
             peaks.add((i, j, k))
     return peaks
@@ -179,8 +182,9 @@ def test_merge_min_segment_size_and_consecutive_ids():
     semantic[2, :3, :3], instance[2, :3, :3] = TABLE, 7  # same id, other class: own segment
     semantic[3, 0, :5] = WALL  # 5 voxels of stuff: dropped
     semantic[4, :4, :4] = 11  # floor: kept
-    out_semantic, out_instance = merge_panoptic(semantic, instance, min_segment_voxels=9,
-                                                fill_radius=None)
+    out_semantic, out_instance = merge_panoptic(
+        semantic, instance, min_segment_voxels=9, fill_radius=None
+    )
     assert (out_semantic[1] == 0).all() and (out_semantic[3] == 0).all()
     assert sorted(out_instance.unique().tolist()) == [0, 1, 2]
     assert len(out_instance[0, :3, :4].unique()) == 1 and len(out_instance[2, :3, :3].unique()) == 1
@@ -188,23 +192,45 @@ def test_merge_min_segment_size_and_consecutive_ids():
     assert scaled_min_segment_voxels(0.03) == 100 and scaled_min_segment_voxels(0.12) == 2
 
 
+# The official scan (reference: hole filling), written out: each axis over -3 .. 2 sorted by
+# |offset| (0, -1, 1, -2, 2, -3), nested x, y, z; not the Euclidean order.
+OFFICIAL_AXIS = (0, -1, 1, -2, 2, -3)
+
+
+def _naive_fill(labels: torch.Tensor, holes: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """Hole filling of (g, g, g) int64 ``labels`` at bool ``holes`` by nested loops over
+    OFFICIAL_AXIS, and how many holes took a label other than the one of their nearest
+    (Euclidean) labelled neighbour."""
+    g, lab = labels.shape[0], labels.tolist()
+    filled, differ = labels.clone(), 0
+    for i, j, k in holes.nonzero().tolist():
+        found = []  # (squared distance, scan rank, label) of the labelled neighbours
+        for dx in OFFICIAL_AXIS:
+            for dy in OFFICIAL_AXIS:
+                for dz in OFFICIAL_AXIS:
+                    x, y, z = i + dx, j + dy, k + dz
+                    if 0 <= x < g and 0 <= y < g and 0 <= z < g and lab[x][y][z] > 0:
+                        found.append((dx * dx + dy * dy + dz * dz, len(found), lab[x][y][z]))
+        if found:
+            filled[i, j, k] = found[0][2]
+            differ += found[0][2] != min(found)[2]
+    return filled, differ
+
+
 def test_fill_order_and_fill_holes_against_loop():
     order = fill_order(3)
-    assert order.shape == (216, 3) and order[:3].tolist() == [[0, 0, 0], [0, 0, -1], [0, 0, 1]]
+    written = [(x, y, z) for x in OFFICIAL_AXIS for y in OFFICIAL_AXIS for z in OFFICIAL_AXIS]
+    assert order.shape == (216, 3) and order.tolist() == [list(o) for o in written]
     gen = torch.Generator().manual_seed(2)
-    labels = torch.randint(1, 4, (7, 7, 7), generator=gen) * (torch.rand(7, 7, 7) < 0.08)
-    holes = (labels == 0) & (torch.rand(7, 7, 7, generator=gen) < 0.5)
-    filled = fill_holes(labels, holes, radius=3)
-    for i, j, k in itertools.product(range(7), repeat=3):
-        want = int(labels[i, j, k])
-        if holes[i, j, k]:
-            for di, dj, dk in order.tolist():
-                p = (i + di, j + dj, k + dk)
-                if all(0 <= q < 7 for q in p) and labels[p] > 0:
-                    want = int(labels[p])
-                    break
-        assert filled[i, j, k] == want
-    assert (filled[holes] > 0).any()
+    labels = torch.randint(1, 4, (10, 10, 10), generator=gen)
+    labels *= torch.rand(10, 10, 10, generator=gen) < 0.02  # 20 labelled voxels
+    holes = (labels == 0) & (torch.rand(10, 10, 10, generator=gen) < 0.5)
+    want, differ = _naive_fill(labels, holes)
+    assert torch.equal(fill_holes(labels, holes, radius=3), want)
+    # Measured: 458 of 500 holes filled, 42 without a labelled voxel in range; 58 of the filled
+    # ones take another label than their nearest labelled voxel: the scan order decides.
+    assert (want[holes] > 0).sum() > 400 and (want[holes] == 0).sum() > 20
+    assert differ > 40
 
 
 def test_panoptic_from_outputs_centers2d():
@@ -214,10 +240,20 @@ def test_panoptic_from_outputs_centers2d():
     geometry = torch.where(semantic > 0, 0.5, 3.0)[None]
     geometry[0, 9, 12, 13] = 0.5  # a chair-interior voxel predicted as surface with class 0 ...
     logits[:, 9, 12, 13] = torch.nn.functional.one_hot(torch.tensor(0), 13).float()
-    outputs = {"occupancy3d": torch.ones(1, 1, G, G, G), "geometry": geometry[None],
-               "semantic3d": logits[None], "offset3d": offset[None]}
-    out = panoptic_from_outputs(outputs, grouping="centers2d", grid=GRID, centers=centers,
-                                center_classes=classes, min_segment_voxels=10)
+    outputs = {
+        "occupancy3d": torch.ones(1, 1, G, G, G),
+        "geometry": geometry[None],
+        "semantic3d": logits[None],
+        "offset3d": offset[None],
+    }
+    out = panoptic_from_outputs(
+        outputs,
+        grouping="centers2d",
+        grid=GRID,
+        centers=centers,
+        center_classes=classes,
+        min_segment_voxels=10,
+    )
     assert out["instance"][9, 12, 13] == out["instance"][9, 11, 12] > 0  # ... gets filled
     assert sorted(out["instance"].unique().tolist()) == [0, 1, 2]
     assert (out["semantic"][8:16, 14, 12:15] == WALL).all()

@@ -48,14 +48,17 @@ def _naive_voxels(k: Intrinsics):
                     yield (i * G + j) * G + kk, math.floor(v), math.floor(u), z, plane
 
 
-def _naive_room(depth: np.ndarray, semantic: np.ndarray) -> np.ndarray:
-    """The official room bound (reference §7.2) transcribed as loops, for one (h, w) frame."""
+def _naive_room(depth: np.ndarray, semantic: np.ndarray, erosion: int = 5) -> np.ndarray:
+    """The official room bound (reference §7.2) transcribed as loops, for one (h, w) frame; a
+    pixel stays layout when every in-image pixel of its ``erosion`` x ``erosion`` window is."""
     h, w = depth.shape
+    r = erosion // 2
     layout = np.isin(semantic, (10, 11, 12))
     eroded = np.zeros_like(layout)
     for v in range(h):
         for u in range(w):
-            eroded[v, u] = layout[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3].all()
+            eroded[v, u] = all(layout[y, x] for y in range(max(v - r, 0), min(v + r + 1, h))
+                               for x in range(max(u - r, 0), min(u + r + 1, w)))  # fmt: skip
     room = depth * eroded
 
     def first(values):
@@ -63,15 +66,19 @@ def _naive_room(depth: np.ndarray, semantic: np.ndarray) -> np.ndarray:
 
     padded = room.copy()
     row_max, col_max = room.max(1), room.max(0)
-    for line, fill in ((np.s_[0, :], first(row_max)), (np.s_[-1, :], first(row_max[::-1])),
-                       (np.s_[:, 0], first(col_max)), (np.s_[:, -1], first(col_max[::-1]))):
+    for line, fill in (
+        (np.s_[0, :], first(row_max)),
+        (np.s_[-1, :], first(row_max[::-1])),
+        (np.s_[:, 0], first(col_max)),
+        (np.s_[:, -1], first(col_max[::-1])),
+    ):
         original = room[line]
         padded[line] = np.where(original == 0, fill, original)
 
     def fill_gaps(a):
         a = a.copy()
         for idx in np.flatnonzero(a == 0):
-            left, right = a[:idx][a[:idx] != 0], a[idx + 1:][a[idx + 1:] != 0]
+            left, right = a[:idx][a[:idx] != 0], a[idx + 1 :][a[idx + 1 :] != 0]
             a[idx] = max(left.min() if len(left) else 0.0, right.min() if len(right) else 0.0)
         return a
 
@@ -79,15 +86,28 @@ def _naive_room(depth: np.ndarray, semantic: np.ndarray) -> np.ndarray:
     return np.minimum(col[None, :], row[:, None])
 
 
-def _naive_lift(mode: str, inputs, ks, channel_of_id=None, far="frustum", front=3, back=5,
-                band=3.0, plane_code=False):
+def _naive_lift(
+    mode: str,
+    inputs,
+    ks,
+    channel_of_id=None,
+    far="frustum",
+    front=3,
+    back=5,
+    band=3.0,
+    plane_code=False,
+):
     b = inputs["depth"].shape[0]
     depth = inputs["depth"][:, 0].double().numpy()
     soft = inputs["semantic2d"].softmax(1).double().numpy()
     occ = inputs["occupancy2d"].sigmoid().double().numpy() if mode == "occupancy" else None
-    out = {"semantic": np.zeros((b, C, G**3)), "depth_code": np.zeros((b, 2, G**3)),
-           "occupancy": np.zeros((b, G**3)), "mask": np.zeros((b, G**3), bool),
-           "band": np.zeros((b, G**3), bool)}
+    out = {
+        "semantic": np.zeros((b, C, G**3)),
+        "depth_code": np.zeros((b, 2, G**3)),
+        "occupancy": np.zeros((b, G**3)),
+        "mask": np.zeros((b, G**3), bool),
+        "band": np.zeros((b, G**3), bool),
+    }
     if channel_of_id is not None:
         out["instance"] = np.zeros((b, 17, G**3))
     for f in range(b):
@@ -122,9 +142,12 @@ def _compare(lifted, naive, keys):
     assert naive["mask"].sum() > 200, "test region too small to mean anything"
     for key in keys:
         got = lifted[key].reshape(b, -1, G**3).double().numpy()
-        np.testing.assert_allclose(got.squeeze(1) if key in ("occupancy", "band") else got,
-                                   naive[key],
-                                   atol=1e-5, err_msg=key)
+        np.testing.assert_allclose(
+            got.squeeze(1) if key in ("occupancy", "band") else got,
+            naive[key],
+            atol=1e-5,
+            err_msg=key,
+        )
 
 
 @pytest.mark.parametrize("plane_code", [False, True])
@@ -164,11 +187,22 @@ def test_room_bound_matches_official_loops():
         want = _naive_room(depth[f].double().numpy(), semantic[f].numpy())
         np.testing.assert_allclose(got[f].double().numpy(), want, atol=1e-6)
         assert (want > 0).all()
-    random_depth = torch.rand(3, 9, 11) * 5
-    random_labels = torch.randint(9, 13, (3, 9, 11))
+    gen = torch.Generator().manual_seed(5)
+    random_depth = 0.5 + torch.rand(3, 9, 11, generator=gen) * 5
+    random_labels = torch.randint(10, 13, (3, 9, 11), generator=gen)  # wall, floor, ceiling
+    random_labels[torch.rand(3, 9, 11, generator=gen) < 0.08] = 3  # 8 % scattered chairs
     random_labels[2] = 3  # no layout pixel at all: bound 0 everywhere
-    got = room_layout_depth(random_depth, random_labels, erosion=3)
-    assert (got[2] == 0).all()
+    by_erosion = {}
+    for erosion in (1, 3, 5):
+        got = room_layout_depth(random_depth, random_labels, erosion=erosion)
+        for f in range(3):
+            want = _naive_room(random_depth[f].double().numpy(), random_labels[f].numpy(), erosion)
+            np.testing.assert_allclose(got[f].double().numpy(), want, atol=1e-6, err_msg=erosion)
+        assert (got[2] == 0).all() and (got[:2] > 0).all()
+        by_erosion[erosion] = got[:2]
+    # The window matters on these frames: each erosion gives another bound.
+    assert not torch.equal(by_erosion[1], by_erosion[3])
+    assert not torch.equal(by_erosion[3], by_erosion[5])
 
 
 def test_occupancy_mode_with_room_bound_matches_loop():
@@ -178,7 +212,8 @@ def test_occupancy_mode_with_room_bound_matches_loop():
     naive = _naive_lift("occupancy", inputs, [K0, K0], far="room")
     _compare(lifted, naive, ("semantic", "occupancy", "depth_code"))
     to_end = Lifting(mode="occupancy", far_bound="frustum", **GRID_KW)(
-        intrinsic=_matrix(K0), **inputs)["mask"]
+        intrinsic=_matrix(K0), **inputs
+    )["mask"]
     assert lifted["mask"].sum() < to_end.sum() and not (lifted["mask"] & ~to_end).any()
 
 
@@ -187,7 +222,8 @@ def test_surface_mode_matches_loop(band):
     inputs = _inputs(seed=5)
     del inputs["occupancy2d"]
     lifted = Lifting(mode="surface", surface_band=band, **GRID_KW)(
-        intrinsic=torch.stack([_matrix(K1), _matrix(K0)]), **inputs)
+        intrinsic=torch.stack([_matrix(K1), _matrix(K0)]), **inputs
+    )
     naive = _naive_lift("surface", inputs, [K1, K0], band=band)
     _compare(lifted, naive, ("semantic", "depth_code"))
     assert "occupancy" not in lifted
@@ -200,12 +236,20 @@ def test_instance_mode_matches_loop():
     instance2d = torch.randint(0, 6, (2, H, W), generator=gen)
     inputs = {"depth": inputs["depth"], "instance2d": instance2d}
     lift = Lifting(mode="instance", assignment="random", **GRID_KW)
-    lifted = lift(intrinsic=_matrix(K0), generator=torch.Generator().manual_seed(4),
-                  semantic2d=torch.randn(2, C, H, W), **inputs)  # semantics are not lifted
+    lifted = lift(
+        intrinsic=_matrix(K0),
+        generator=torch.Generator().manual_seed(4),
+        semantic2d=torch.randn(2, C, H, W),
+        **inputs,
+    )  # semantics are not lifted
     channel = lifted["instance_channel"]
     assert lifted["instance"].shape == (2, 17, G, G, G) and "semantic" not in lifted
-    naive = _naive_lift("surface", {**inputs, "semantic2d": torch.zeros(2, C, H, W)}, [K0, K0],
-                        channel_of_id=channel)
+    naive = _naive_lift(
+        "surface",
+        {**inputs, "semantic2d": torch.zeros(2, C, H, W)},
+        [K0, K0],
+        channel_of_id=channel,
+    )
     _compare(lifted, naive, ("depth_code",))
     got = lifted["instance"].reshape(2, 17, -1).numpy()
     np.testing.assert_array_equal(got, naive["instance"])
@@ -219,19 +263,42 @@ def test_batched_mixed_intrinsics_equal_single_frames():
     ks = torch.stack([_matrix(K1), _matrix(K0)])
     batched = lift(intrinsic=ks, **inputs)
     for f in range(2):
-        single = lift(intrinsic=ks[f], **{k: v[f:f + 1] for k, v in inputs.items()})
+        single = lift(intrinsic=ks[f], **{k: v[f : f + 1] for k, v in inputs.items()})
         for key, value in single.items():
-            torch.testing.assert_close(batched[key][f:f + 1], value, msg=key)
+            torch.testing.assert_close(batched[key][f : f + 1], value, msg=key)
     assert len(lift._cache) == 1
+
+
+def _hand_gradients(inputs, w_sem: np.ndarray, w_occ: np.ndarray):
+    """d/d(semantic2d, occupancy2d) of sum(w_sem * lifted semantic) + sum(w_occ * lifted
+    occupancy), worked by hand: each lifted voxel copies softmax(semantic2d) of its pixel and
+    sigmoid(occupancy2d) of its (plane, pixel), so a pixel collects the weights of its voxels
+    and the chain rule gives s * (g - s.g) and sigmoid' * g. Shapes (C, H, W), (M, H, W)."""
+    inputs = {k: v.detach() for k, v in inputs.items()}
+    mask = _naive_lift("occupancy", inputs, [K0])["mask"][0]
+    g_sem, g_occ = np.zeros((C, H, W)), np.zeros((M, H, W))
+    for flat, pv, pu, _, plane in _naive_voxels(K0):
+        if mask[flat]:
+            g_sem[:, pv, pu] += w_sem[:, flat]
+            g_occ[plane, pv, pu] += w_occ[flat]
+    soft = inputs["semantic2d"][0].softmax(0).double().numpy()
+    sig = inputs["occupancy2d"][0].sigmoid().double().numpy()
+    return soft * (g_sem - (soft * g_sem).sum(0)), sig * (1 - sig) * g_occ
 
 
 def test_gradients_reach_semantics_and_occupancy_not_depth():
     inputs = {k: v.requires_grad_() for k, v in _inputs(batch=1).items()}
     lifted = Lifting(mode="occupancy", far_bound="frustum", **GRID_KW)(
-        intrinsic=_matrix(K0), **inputs)
-    (lifted["semantic"].sum() + lifted["occupancy"].sum()).backward()
-    assert inputs["occupancy2d"].grad.abs().sum() > 0
-    assert inputs["semantic2d"].grad is not None
+        intrinsic=_matrix(K0), **inputs
+    )
+    gen = torch.Generator().manual_seed(9)
+    w_sem, w_occ = torch.randn(C, G**3, generator=gen), torch.randn(G**3, generator=gen)
+    loss = (lifted["semantic"].reshape(C, -1) * w_sem).sum()
+    (loss + (lifted["occupancy"].reshape(-1) * w_occ).sum()).backward()
+    want_sem, want_occ = _hand_gradients(inputs, w_sem.double().numpy(), w_occ.double().numpy())
+    assert np.abs(want_sem).max() > 0.1 and np.abs(want_occ).max() > 0.1
+    np.testing.assert_allclose(inputs["semantic2d"].grad[0].numpy(), want_sem, atol=1e-5)
+    np.testing.assert_allclose(inputs["occupancy2d"].grad[0].numpy(), want_occ, atol=1e-5)
     assert not lifted["depth_code"].requires_grad and inputs["depth"].grad is None
 
 
@@ -261,7 +328,8 @@ def test_surface_band_hugs_the_real_3dfront_surface(reference_data):
     depth = torch.nn.functional.interpolate(depth[None, None], size=(120, 160), mode="nearest")
     k = FRONT3D_INTRINSICS.rescale(160, 120)
     lifted = Lifting(mode="surface")(
-        depth=depth, intrinsic=_matrix(k), semantic2d=torch.zeros(1, 1, 120, 160))
+        depth=depth, intrinsic=_matrix(k), semantic2d=torch.zeros(1, 1, 120, 160)
+    )
     geometry = torch.from_numpy(np.load(sample / "geometry_0007.npz")["data"]).float()
     distance = geometry[lifted["mask"][0]]
     # Band voxels lie within the band (3) plus a voxel of discretisation of the GT surface; a
@@ -275,7 +343,7 @@ def _frame_from_areas(areas: dict[int, int], size: tuple[int, int] = (6, 8)) -> 
     flat = torch.zeros(size[0] * size[1], dtype=torch.int64)
     start = 0
     for instance, area in areas.items():
-        flat[start:start + area] = instance
+        flat[start : start + area] = instance
         start += area
     return flat[torch.randperm(flat.numel(), generator=torch.Generator().manual_seed(0))].view(size)
 
@@ -303,8 +371,12 @@ def test_assignments_against_naive_sorting():
     frames[1][frames[1] > 4] = 0  # fewer instances than channels
     classes = torch.randint(1, 10, (3, 14), generator=gen)
     category = assign_instance_channels(frames, classes, num_channels=6, assignment="category")
-    draws = [assign_instance_channels(frames, classes, num_channels=6,
-                                      generator=torch.Generator().manual_seed(s)) for s in range(4)]
+    draws = [
+        assign_instance_channels(
+            frames, classes, num_channels=6, generator=torch.Generator().manual_seed(s)
+        )
+        for s in range(4)
+    ]
     for f in range(3):
         want = _naive_channels(frames[f].numpy(), classes[f].numpy(), 6)
         got = {i: c for i, c in enumerate(category[f].tolist()) if c}
@@ -313,8 +385,9 @@ def test_assignments_against_naive_sorting():
             got = {i: c for i, c in enumerate(rnd[f].tolist()) if c}
             assert set(got) == set(want) and len(set(got.values())) == len(got)
             assert all(1 <= c <= 6 for c in got.values())
-    again = assign_instance_channels(frames, classes, num_channels=6,
-                                     generator=torch.Generator().manual_seed(0))
+    again = assign_instance_channels(
+        frames, classes, num_channels=6, generator=torch.Generator().manual_seed(0)
+    )
     torch.testing.assert_close(again, draws[0])
     assert any(not torch.equal(draws[0], d) for d in draws[1:])
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from buol.classes import NUM_LOGITS
 from buol.geometry import FRONT3D_INTRINSICS
@@ -12,8 +13,13 @@ from buol.models.model3d import Model3D
 
 CHAIR, WALL = 3, 10
 GRID = dict(grid_size=32, voxel_size=0.24, num_planes=25)  # a 7.68 m cube, planes of 24 cm
-SMALL = dict(stem_channels=4, encoder_channels=(4, 4, 4, 4), decoder_channels=(4, 4, 4),
-             skip_channels=(4, 4, 4), dropout=0.0)  # two passes must match
+SMALL = dict(
+    stem_channels=4,
+    encoder_channels=(4, 4, 4, 4),
+    decoder_channels=(4, 4, 4),
+    skip_channels=(4, 4, 4),
+    dropout=0.0,
+)  # two passes must match
 
 
 def _lift(mode: str) -> tuple[dict, Lifting]:
@@ -23,8 +29,12 @@ def _lift(mode: str) -> tuple[dict, Lifting]:
     semantic = torch.full((1, NUM_LOGITS, 12, 16), -10.0)
     semantic[:, CHAIR] = 10.0
     lifting = Lifting(mode=mode, surface_band=1, far_bound="frustum", **GRID)
-    lifted = lifting(depth=torch.full((1, 12, 16), 2.0), intrinsic=k, semantic2d=semantic,
-                     occupancy2d=torch.zeros(1, GRID["num_planes"], 12, 16))
+    lifted = lifting(
+        depth=torch.full((1, 12, 16), 2.0),
+        intrinsic=k,
+        semantic2d=semantic,
+        occupancy2d=torch.zeros(1, GRID["num_planes"], 12, 16),
+    )
     return lifted, lifting
 
 
@@ -65,11 +75,21 @@ def test_no_thing_prior_behind_the_surface_under_buol():
 
 
 def test_bu_band_prior_equals_the_whole_lifted_region():
-    """In the surface mode the band is the lifted region: BU's prior is unchanged."""
+    """In the surface mode the band is the lifted region: BU's prior is unchanged. Both regions
+    add the log of the lifted semantics average-pooled to the stride-2 grid (written out here),
+    and a band thinner than the lifted region moves the band prior only."""
     lifted, _ = _lift("surface")
     assert torch.equal(lifted["band"], lifted["mask"])
-    torch.testing.assert_close(_prior(lifted, "concat", "band"),
-                               _prior(lifted, "concat", "lifted"))
+    pooled = F.avg_pool3d(lifted["semantic"] * lifted["mask"][:, None], 2)  # (1, C, 16, 16, 16)
+    expected = torch.log(pooled.clamp_min(1e-3))
+    assert expected[0, CHAIR].std() > 0.1  # partly lifted cells: the pooling is seen
+    for region in ("band", "lifted"):
+        torch.testing.assert_close(_prior(lifted, "concat", region), expected, msg=region)
+    # Control: a band of every other depth slice of the lifted region.
+    even = (torch.arange(GRID["grid_size"]) % 2 == 0).view(1, 1, 1, -1)
+    thin = {**lifted, "band": lifted["mask"] & even}
+    assert (_prior(thin, "concat", "band") - expected).abs().max() > 0.5
+    torch.testing.assert_close(_prior(thin, "concat", "lifted"), expected)
 
 
 def test_band_prior_needs_the_band():
