@@ -12,7 +12,8 @@ import torch
 from torch import nn
 
 from buol.models import fields
-from buol.models.blocks3d import INSTANCE_EPS, ASPP3d, TransposedConv3d, norm3d
+from buol.models.blocks3d import INSTANCE_EPS, norm3d
+from buol.models.decoder3d import ASPP3d, TransposedConv3d
 from buol.models.ops3d import dilate
 from buol.models.sites3d import build_sites
 from buol.official.relayout import LAYOUTS

@@ -1,9 +1,9 @@
 """One forward for the three backends of the 3D network: dense, masked dense and sparse.
 
-The blocks of ``blocks3d`` apply their layers through ``apply``. On a plain ``Tensor`` every op
-is the ordinary dense one, so the dense network is unchanged. On a ``Field`` the same layers
-follow the official sparse semantics (``sites3d``): activations exist only on the sites of their
-level and normalisation statistics are taken over those sites.
+The blocks of ``blocks3d`` and ``decoder3d`` apply their layers through ``apply``. On a plain
+``Tensor`` every op is the ordinary dense one, so the dense network is unchanged. On a
+``Field`` the same layers follow the official sparse semantics (``sites3d``): activations exist
+only on the sites of their level and normalisation statistics are taken over those sites.
 
 - ``Field(sparse=True)``: ``data`` is (N, C) rows, one per site, computed by gather-GEMM
   (``sparse3d``); the work scales with the sites.
@@ -168,7 +168,7 @@ def cat(parts: list[Tensor | Field]) -> Tensor | Field:
 
 
 def transposed(weight: Tensor, x: Field, dst: Level) -> Field:
-    """The k4 stride-2 transposed convolution (``blocks3d.TransposedConv3d``) from the level of
+    """The k4 stride-2 transposed convolution (``decoder3d.TransposedConv3d``) from the level of
     ``x`` onto the finer level ``dst``; weight (C_in, C_out, 4, 4, 4).
 
     Every site of ``dst`` gets the sum over its active coarse cells, so a site with none (an

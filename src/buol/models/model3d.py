@@ -16,7 +16,8 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from buol.classes import NUM_LOGITS
-from buol.models.blocks3d import Decoder3d, Heads3d, Norm, ResNet3d
+from buol.models.blocks3d import Norm, ResNet3d
+from buol.models.decoder3d import Decoder3d, Heads3d
 from buol.models.fields import field_of
 from buol.models.ops3d import dilate, upsample
 from buol.models.prior3d import log_prior

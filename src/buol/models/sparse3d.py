@@ -203,7 +203,7 @@ def transposed_rows(fine: Level, coarse: Level) -> list[tuple[Tensor, Tensor, Te
     (cached on ``fine``), one per parity class of the fine sites.
 
     Fine cell n reads coarse cell I through kernel offset a = n - 2I in {0..3} per axis
-    (MinkowskiEngine's even-kernel rule, ``blocks3d.TransposedConv3d``): the two cells
+    (MinkowskiEngine's even-kernel rule, ``decoder3d.TransposedConv3d``): the two cells
     I = n // 2 - j, j in {0, 1}, with a = n % 2 + 2 j. Sites of one parity class (n % 2 per axis)
     share their 8 offsets.
 
