@@ -188,3 +188,34 @@ def test_the_layout_at_paper_scale_is_975_entries_and_121760967_parameters(datas
     assert math.prod(released["bb2d.conv1.weight"].shape) == 64 * 3 * 7 * 7
     back = to_buol(released, state, official_table(), "x")
     assert all(torch.equal(back[k], v) for k, v in state.items())
+
+
+@pytest.mark.parametrize(("dataset", "surface"), [("front3d", 1.5), ("matterport", 2.0)])
+def test_released_weights_select_the_official_post_processing(dataset, surface):
+    """experiment=<dataset>_paper with a released file: the official 2D centres (threshold
+    0.1, NMS 7, top-k 200, stuff 64 px), geometry truncated at 3.0 where the occupancy logit
+    is <= 0, the dataset's surface threshold, 100-voxel segments and the radius-3 fill."""
+    import inspect
+
+    from buol.models.grouping2d import panoptic2d
+    from buol.models.grouping3d import extract_surface, scaled_min_segment_voxels
+    from buol.models.grouping3d_merge import panoptic_from_outputs
+    from buol.official.build import compose_experiment
+
+    cfg = compose_experiment(dataset)
+    options = dict(cfg.model.stage3d.grouping_options)
+    assert options == {"surface_threshold": surface, "fill_radius": 3}
+    assert cfg.model.stage3d.grouping == "centers2d" and cfg.data.voxel_size == 0.03
+    assert scaled_min_segment_voxels(cfg.data.voxel_size) == 100
+    defaults = {k: p.default for k, p in inspect.signature(panoptic2d).parameters.items()}
+    assert (defaults["threshold"], defaults["nms_kernel"], defaults["top_k"]) == (0.1, 7, 200)
+    assert defaults["stuff_area"] == 64
+    assert inspect.signature(extract_surface).parameters["truncation"].default == 3.0
+    assert inspect.signature(panoptic_from_outputs).parameters["fallback"].default == "drop"
+    # Hand-worked: logits <= 0 are truncated to 3.0, |1.6| is surface at 2.0 only.
+    occupancy = torch.tensor([1.0, -1.0, 1.0, 1.0]).view(1, 1, 4)
+    geometry = torch.tensor([0.5, 0.2, 1.6, -1.4]).view(1, 1, 4)
+    _, found, gated = extract_surface(occupancy, geometry, torch.zeros(13, 1, 1, 4),
+                                      surface_threshold=surface)  # fmt: skip
+    assert gated.flatten().tolist() == pytest.approx([0.5, 3.0, 1.6, -1.4])
+    assert found.flatten().tolist() == [True, False, surface == 2.0, True]
