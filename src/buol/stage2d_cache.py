@@ -3,10 +3,11 @@
 An entry folder holds ``model2d.ckpt`` (weights only, the frozen model of the 3D stage),
 ``val_metrics_2d.json`` (its last validation scores, such as ``val/miou_th``), ``.lock`` and
 ``last_used`` (touched on every reuse, for pruning). Runs with the same key (same 2D config,
-data, seed and 2D budget) coordinate through the lock: the first one trains and
-publishes the checkpoint atomically (temporary file in the entry folder, fsync, ``os.replace``);
-the others wait on the lock, then find the entry and reuse it. A cached file that no longer loads
-is retrained and replaced, with a warning naming it.
+data, seed, 2D budget and trainer config, precision included: ``stage2d_key``) coordinate
+through the lock: the first one trains and publishes the checkpoint atomically (temporary file
+in the entry folder, fsync, ``os.replace``); the others wait on the lock, then find the entry
+and reuse it. A cached file that no longer loads is retrained and replaced, with a warning
+naming it.
 
 Pruning: ``python -m buol.stage2d_cache [--cache-dir DIR] [--older-than DAYS] [--dry-run]``
 deletes entries not used for DAYS days (all entries with ``--older-than 0``).
@@ -45,7 +46,12 @@ def _container(node) -> dict:
 
 
 def stage2d_key(cfg: DictConfig) -> str:
-    """Hash of everything that determines the 2D checkpoint: 2D config, data, seed, budget."""
+    """Hash (16 hex digits of SHA-1) of everything that determines the 2D checkpoint: the 2D
+    model config (``model.stage2d``); the data config (``root`` made absolute; ``_DATA_IGNORED``
+    and the generator's ``workers`` / ``regenerate`` / ``default_root`` left out; the synthetic
+    generator's ``VERSION`` added); the seed; the 2D budget (``budget.stage2d``); and the
+    trainer config (``precision``, ``accelerator``, ``devices``, ...: all but
+    ``enable_progress_bar``)."""
     data = {k: v for k, v in _container(cfg.data).items() if k not in _DATA_IGNORED}
     if data.get("root") is not None:  # "./data/x" and its absolute spelling are one dataset
         data["root"] = str(Path(data["root"]).resolve())
