@@ -19,7 +19,7 @@ from PIL import Image
 from buol.geometry import FRONT3D_INTRINSICS
 from buol.official.__main__ import main as official_main
 from buol.official.build import build_stage3d, compose_experiment
-from buol.official.reader import official_table, to_official
+from buol.official.reader import OfficialWeightsError, official_table, to_official
 from buol.predict.images import fit_to_model
 from buol.predict.model import load_stage3d
 from buol.predict.outputs2d import CLASS_NAMES
@@ -187,3 +187,23 @@ def test_released_weights_run_in_float32_unless_a_precision_is_given(released):
     explicit = cfg.copy()
     explicit.trainer.precision = "bf16-mixed"
     assert resolve_precision(explicit, official) == "bf16-mixed"
+
+
+def test_predict_refuses_a_released_file_missing_a_3d_key_and_writes_nothing(released, tmp_path):
+    cfg, _, path = released
+    contents = torch.load(path, weights_only=True)
+    key = "bu3d.semantic.classifier.semantic3d.1.kernel"
+    del contents["state_dict"][key]
+    broken = tmp_path / "front3d.pth"
+    torch.save(contents, broken)
+    photo = tmp_path / "room.png"
+    Image.fromarray(np.zeros((120, 160, 3), dtype=np.uint8)).save(photo)
+    run = cfg.copy()
+    run.input, run.ckpt_path, run.intrinsics = str(photo), str(broken), "front3d"
+    run.out = str(tmp_path / "pred")
+    with pytest.raises(OfficialWeightsError) as err:
+        predict(run)
+    text = str(err.value)
+    assert f"ckpt_path={broken}: missing key '{key}'" in text and "\n" not in text
+    assert "experiment=front3d_paper" in text  # the hint
+    assert not (tmp_path / "pred").exists()
