@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -38,6 +39,7 @@ LIFT_DATA = ("data.synthetic.train=48", "data.synthetic.val=2", "data.synthetic.
 LIFT_2D = ("stage=2d", "cache_2d=false", "budget.stage2d.max_epochs=8",
            "trainer.limit_val_batches=1", "checkpoint.every_n_train_steps=null",
            "checkpoint.every_n_epochs=null", "logger=none")  # fmt: skip
+STALE_S = 3600  # a cached model of other sources unused this long is deleted
 SOURCES = Path(__file__).resolve().parents[1] / "src" / "buol"
 
 
@@ -80,7 +82,9 @@ def lifting_2d(request, lift_root, tmp_path_factory) -> Path:
             run(tiny_config(tmp, lift_root, *LIFT_DATA, *LIFT_2D))
             trained = (tmp / "run" / "model2d.ckpt").read_bytes()
             atomic_write(model, lambda path: path.write_bytes(trained))
-            for old in cache.iterdir():  # 50 MB each: keep only the current sources' model
-                if old.is_dir() and old != model.parent:
-                    shutil.rmtree(old, ignore_errors=True)
+        os.utime(model.parent)  # in use: a session on other sources keeps it for STALE_S
+        stale = time.time() - STALE_S
+        for old in cache.iterdir():  # 50 MB each: drop the other sources' models once unused
+            if old.is_dir() and old != model.parent and old.stat().st_mtime < stale:
+                shutil.rmtree(old, ignore_errors=True)
     return model
