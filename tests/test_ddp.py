@@ -2,7 +2,9 @@
 
 ``python train.py`` runs in a subprocess because Lightning's ``ddp`` starts rank 1 by re-running
 the command line. A Python audit hook (``tests/io_trace``) records which process (LOCAL_RANK)
-opened or renamed which file, so the test sees the real reads and writes of each rank.
+opened or renamed which file from Python, so the test sees the real reads of each rank. Writes
+are checked on the file system as well: the hook cannot see a file that C++ opens
+(``torch.save`` to a path), so rank 1 gets a run folder of its own, which must stay empty.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ DATA = ["data.synthetic.train=8", "data.synthetic.val=3", "data.synthetic.test=3
 
 def train(tmp: Path, name: str, *overrides: str, status: int = 0) -> tuple[Path, dict[str, list]]:
     """``python train.py`` into ``tmp/name`` (exit ``status`` expected, its own session, so a
-    signal to its process group stays in it); returns the run folder and {rank: [(kind, path)]}."""
+    signal to its process group stays in it); returns the run folder and {rank: [(kind, path)]}.
+    With the ``PER_RANK`` overrides, rank r's run folder is ``tmp/name_rank<r>``."""
     trace = tmp / f"trace_{name}"
     paths = os.pathsep.join([str(ROOT / "tests" / "io_trace"), str(ROOT / "tests")])
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=paths)
@@ -65,6 +68,18 @@ def train(tmp: Path, name: str, *overrides: str, status: int = 0) -> tuple[Path,
     return tmp / name, events
 
 
+# paths.output_dir per process: a launched rank re-runs this command line with its LOCAL_RANK
+# set (rank 0 resolves it unset or "0"), so each rank's run files go to a folder of its own.
+PER_RANK = "paths.output_dir=${hydra:run.dir}_rank${oc.env:LOCAL_RANK,0}"
+
+
+def snapshot(folder: Path) -> dict[str, tuple[int, int]]:
+    """Every file under ``folder`` (none if absent): {relative path: (bytes, mtime in ns)}."""
+    files = (p for p in folder.rglob("*") if p.is_file()) if folder.exists() else ()
+    return {p.relative_to(folder).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in files}  # fmt: skip
+
+
 def frames_read(events: list, data: Path, split: str) -> set[str]:
     """Names of the frames of ``split`` whose image this process read."""
     read = {f"{p.parent.name}/{p.stem[4:]}" for kind, p in events if kind == "read"
@@ -78,7 +93,10 @@ def writers(events: dict[int, list], path: Path) -> list[int]:
 
 
 def test_ddp_trains_both_stages_on_two_processes(tmp_path):
-    run, events = train(tmp_path, "ddp", "trainer=ddp_cpu")
+    rank1 = tmp_path / "ddp_rank1"
+    before = snapshot(rank1)
+    _, events = train(tmp_path, "ddp", "trainer=ddp_cpu", PER_RANK)
+    run = tmp_path / "ddp_rank0"
     assert sorted(events) == [0, 1]  # two processes did the work
     data = tmp_path / "data"
 
@@ -95,12 +113,12 @@ def test_ddp_trains_both_stages_on_two_processes(tmp_path):
     assert len(cached) == 1
     assert writers(events, cached[0]).count(0) == 1 and 1 not in writers(events, cached[0])
     assert any(p == cached[0] for kind, p in events[1] if kind == "read")  # rank 1 loads it
-    suffixes = {".ckpt", ".csv", ".json", ".md"}
-    outputs = [p for ev in events.values() for kind, p in ev
-               if kind != "read" and p.is_relative_to(run) and p.suffix in suffixes]  # fmt: skip
-    assert {p.name for p in outputs} >= {"last.ckpt", "metrics.csv", "test_metrics.json"}
-    for path in set(outputs):
-        assert 1 not in writers(events, path), f"rank 1 wrote {path}"
+    # Rank 1 made its run folder (run() does on every rank) and wrote nothing into it, from
+    # Python or C++; rank 0's holds the run's files, those torch.save wrote included.
+    assert rank1.is_dir() and snapshot(rank1) == before == {}, snapshot(rank1)
+    written = snapshot(run)
+    expected = ["checkpoints_3d/last.ckpt", "model3d.ckpt", "test_metrics.json", "test_table.md"]
+    assert all(written.get(name, (0,))[0] > 0 for name in expected), sorted(written)
     assert [p.name for p in (run / "checkpoints_3d").iterdir()] == ["last.ckpt"]
     assert not list(run.glob("csv_3d/version_1"))
 
@@ -163,8 +181,14 @@ def _validate(cfg, stage: str, weights: Path) -> float:
         datamodule.volumes = False
     else:
         module = load_stage3d(weights, cfg)
-    trainer = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
-                        enable_checkpointing=False, enable_model_summary=False,
-                        precision=cfg.trainer.precision)  # the run's: bf16-mixed on native bf16
+    trainer = L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_progress_bar=False,
+        enable_checkpointing=False,
+        enable_model_summary=False,
+        precision=cfg.trainer.precision,
+    )  # the run's: bf16-mixed on native bf16
     trainer.validate(module, datamodule=datamodule, verbose=False)
     return float(trainer.callback_metrics["val/loss"])
