@@ -52,8 +52,9 @@ def assert_3d_stage_learned(folder: Path) -> None:
     """The run's 3D model got gradients: Adam's first moment is non-zero somewhere. (A tiny BUOL
     run on a one-step 2D model lifts no voxel, so its 3D stage trains nothing: comparisons of
     such runs' weights would hold whatever the code did.)"""
-    last = torch.load(folder / "checkpoints_3d" / "last.ckpt", map_location="cpu",
-                      weights_only=False)
+    last = torch.load(
+        folder / "checkpoints_3d" / "last.ckpt", map_location="cpu", weights_only=False
+    )
     moments = [s["exp_avg"] for s in last["optimizer_states"][0]["state"].values()]
     assert moments and any(bool(m.abs().max() > 0) for m in moments), f"{folder}: no 3D gradient"
 
@@ -68,17 +69,24 @@ COMBINATIONS = [(m, a) for m, assignments in declared_variants([CONF]).items() f
 
 
 @pytest.mark.parametrize(("model", "assignment"), COMBINATIONS)
-def test_every_variant_runs_both_stages(tmp_path, data_root, model, assignment, capsys):
+def test_every_variant_runs_both_stages(tmp_path, data_root, model, assignment, capsys, request):
+    """BUOL's 3D stage on a one-step 2D model lifts nothing (its room bound needs a predicted
+    layout), so its row starts from conftest's ``lifting_2d`` and must predict segments."""
+    from prq_checks import assert_consistent_metrics, predicted_segments
+
+    lifting = [f"ckpt_2d={request.getfixturevalue('lifting_2d')}"] if model == "buol" else []
     cfg = tiny_config(
         tmp_path,
         data_root,
         f"model={model}",
         f"assignment={assignment}",
         "trainer.fast_dev_run=true",
+        *lifting,
     )
     run(cfg)
     metrics = json.loads((tmp_path / "run" / "test_metrics.json").read_text())
-    assert 0.0 <= metrics["test/prq"] <= 100.0
+    assert_consistent_metrics(metrics)
+    assert not lifting or predicted_segments(metrics) > 0, metrics
     assert (tmp_path / "run" / "test_table.md").read_text().startswith("| PRQ")
     # The end of the run says what the user got and what to run next.
     printed = capsys.readouterr().out

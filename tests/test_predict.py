@@ -15,6 +15,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from PIL import Image
 
+from buol.data.readers import read_frame
 from buol.evaluate import evaluate
 from buol.geometry import FRONT3D_INTRINSICS, Intrinsics
 from buol.pipeline import run
@@ -174,3 +175,79 @@ def test_bad_inputs_fail_clearly_before_writing(trained, tmp_path):
     with pytest.raises(InputError, match="nope: no such file or folder"):
         predict(config("predict", trained, ckpt, f"input={tmp_path}/nope", *common))
     assert not out.exists() or not files_under(out)
+
+
+# ------------------------------------------------------------------ a photo = its dataset frame
+# A BUOL model whose 2D stage lifts (conftest's ``lifting_2d``) with one 3D step: what it
+# predicts depends on the image through every 2D head and the lifting.
+LIFTING = ("model=buol", "model.stage3d.oracle2d=false", "data.image_size=[64,48]",
+           "data.synthetic.train=48", "data.synthetic.val=2", "data.synthetic.test=8")  # fmt: skip
+VOLUMES = ("semantic", "instance", "geometry")
+
+
+@pytest.fixture(scope="module")
+def lifting_buol(lift_root, lifting_2d, tmp_path_factory) -> Path:
+    tmp = tmp_path_factory.mktemp("lifting_buol")
+    run(config("train", tmp, *LIFTING, f"data.root={lift_root}", f"ckpt_2d={lifting_2d}",
+               "trainer.fast_dev_run=1"))  # fmt: skip
+    return tmp / "run" / "model3d.ckpt"
+
+
+def _frame_photos(cfg, folder: Path, channels: slice = slice(None)) -> tuple[list[str], str]:
+    """The test frames' rgb files copied to ``folder`` (named so that the sorted order is the
+    split's), their channels reordered by ``channels``, and the frames' common camera as
+    ``intrinsics=`` text (at the rgb size)."""
+    from hydra.utils import instantiate
+
+    data = instantiate(cfg.data)
+    data.setup("test")
+    dataset = data.datasets["test"]
+    folder.mkdir()
+    cameras = set()
+    for index, name in enumerate(dataset.frames):
+        scene, frame = name.split("/")
+        rgb = np.asarray(Image.open(Path(dataset.root) / scene / f"rgb_{frame}.png"))
+        Image.fromarray(np.ascontiguousarray(rgb[..., channels])).save(folder / f"{index}.png")
+        k = read_frame(Path(dataset.root), name, "front3d", volumes=False).intrinsics
+        cameras.add((k.fx, k.fy, k.cx, k.cy, k.width, k.height))
+    assert len(cameras) == 1, cameras
+    return list(dataset.frames), ",".join(repr(v) for v in next(iter(cameras))[:4])
+
+
+def _outputs(folder: Path, name: str) -> dict[str, np.ndarray]:
+    """The 3D volumes (G, G, G) and 2D heads (lifting resolution) written for ``name``."""
+    with np.load(folder / f"{name}.npz") as volumes, np.load(folder / f"{name}_2d.npz") as heads:
+        return {**{k: volumes[k] for k in VOLUMES},
+                **{f"2d/{k}": heads[k] for k in heads.files if k != "class_names"}}  # fmt: skip
+
+
+def test_a_test_frame_predicted_as_a_photo_equals_its_input_data_prediction(
+    lift_root, lifting_buol, tmp_path
+):
+    """The rgb file of each test frame, given as a photo with its camera, is predicted exactly
+    as ``input=data`` predicts the frame: the rgb is at the model's size (64 x 48, 4:3) so
+    ``fit=crop`` neither cuts nor resamples, both divide the same uint8 values by 255 and
+    rescale the same camera, and the batches are the same (batch_size=2, split order); so every
+    volume and 2D head is compared bit for bit. Control: the same files in BGR order differ."""
+    common = (*LIFTING, f"data.root={lift_root}", f"ckpt={lifting_buol}", "batch_size=2",
+              "save_2d=true", "meshes=false", "preview=false")  # fmt: skip
+    data_cfg = config("predict", tmp_path, *common, "input=data", f"out={tmp_path}/data")
+    assert predict(data_cfg) == []
+    names, camera = _frame_photos(data_cfg, tmp_path / "rgb")
+    _frame_photos(data_cfg, tmp_path / "bgr", slice(None, None, -1))
+    for kind in ("rgb", "bgr"):
+        photos = (f"input={tmp_path / kind}", f'intrinsics="{camera}"', f"out={tmp_path}/{kind}_")
+        assert predict(config("predict", tmp_path, *common, *photos)) == []
+    seen = changed = 0
+    for index, name in enumerate(names):
+        want = _outputs(tmp_path / "data", name)
+        got, bgr = (_outputs(tmp_path / f"{kind}_", str(index)) for kind in ("rgb", "bgr"))
+        assert set(got) == set(want) and len(want) > 5
+        for key, value in want.items():
+            np.testing.assert_array_equal(got[key], value, err_msg=f"{name} {key}")
+        assert np.abs(bgr["2d/depth"] - want["2d/depth"]).max() > 0.05, name  # measured >= 0.12 m
+        seen += int((want["semantic"] > 0).sum())
+        changed += int((bgr["semantic"] != want["semantic"]).sum())
+    # Something to compare: measured 1153 labelled voxels (5 of the 8 frames lift; the others
+    # predict no room layout), 764 of them with another label from the BGR files.
+    assert seen > 500 and changed > 200, (seen, changed)
