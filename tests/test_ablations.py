@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from prq_checks import assert_consistent_metrics, predicted_segments
 from test_pipeline import TINY
 
 from ablations.report import main as report_main
@@ -15,16 +16,34 @@ from ablations.report import main as report_main
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_miniature_sweep_end_to_end(tmp_path):
+def test_miniature_sweep_end_to_end(tmp_path, lifting_2d):
+    """Both rows start from conftest's ``lifting_2d`` so that BUOL's row lifts voxels."""
     sweep = tmp_path / "sweep"
     command = [
-        sys.executable, "train.py", "-m", "--config-dir", "ablations/conf", "+sweep=ablation",
-        "seed=0", "+row=bu,buol", f"hydra.sweep.dir={sweep}", *TINY,
-        f"paths.root_dir={tmp_path}", f"data.root={tmp_path}/data", "trainer.fast_dev_run=true",
+        sys.executable,
+        "train.py",
+        "-m",
+        "--config-dir",
+        "ablations/conf",
+        "+sweep=ablation",
+        "seed=0",
+        "+row=bu,buol",
+        f"hydra.sweep.dir={sweep}",
+        *TINY,
+        f"paths.root_dir={tmp_path}",
+        f"data.root={tmp_path}/data",
+        "trainer.fast_dev_run=true",
         f"data.synthetic.default_root={tmp_path}/data",
+        f"ckpt_2d={lifting_2d}",
     ]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
+    logged = {p.parent.name.split("_", 1)[1]: json.loads(p.read_text())
+              for p in sweep.glob("*/test_metrics.json")}  # fmt: skip
+    assert sorted(logged) == ["bu_seed0", "buol_seed0"]
+    for values in logged.values():
+        assert_consistent_metrics(values)
+    assert predicted_segments(logged["buol_seed0"]) > 0
     out = tmp_path / "results"
     assert report_main(["--sweep", str(sweep), "--out", str(out)]) == 0
 
@@ -36,7 +55,8 @@ def test_miniature_sweep_end_to_end(tmp_path):
     assert "not measured (missing runs)" in tables
     rows = list(csv.DictReader((out / "runs.csv").open()))
     assert sorted(r["row"] for r in rows) == ["bu", "buol"]
-    assert all(0.0 <= float(r["prq"]) <= 100.0 for r in rows)
+    for r in rows:  # the report's PRQ is the run's logged one
+        assert abs(float(r["prq"]) - logged[f"{r['row']}_seed0"]["test/prq"]) < 1e-3, r
     assert (out / "prq_by_category_buol.png").stat().st_size > 1000
     assert (out / "prq_by_category.png").is_file()
 
@@ -101,8 +121,12 @@ def test_prior_sweep_report_has_only_the_prior_section(tmp_path):
     """A sweep of the prior A/B rows renders its own table and paired comparisons."""
     from ablations.report import render
 
-    values = {"bu_gt2d": (60.0, 58.0), "bu_gt2d_noprior": (55.0, 57.0),
-              "buol_gt2d": (66.0, 62.0), "buol_gt2d_noprior": (61.0, 63.0)}
+    values = {
+        "bu_gt2d": (60.0, 58.0),
+        "bu_gt2d_noprior": (55.0, 57.0),
+        "buol_gt2d": (66.0, 62.0),
+        "buol_gt2d_noprior": (61.0, 63.0),
+    }
     for n, (row, prqs) in enumerate(values.items()):
         for seed, prq in enumerate(prqs):
             _finished_job(tmp_path / "sweep" / f"{n}_{seed}", row, seed, prq)
@@ -128,8 +152,10 @@ def test_2d_scores_are_reported_per_seed(tmp_path):
             scores = {"val/miou_th": chair / 2, "val/iou/chair": chair}
             (folder / "val_metrics_2d.json").write_text(json.dumps(scores))
     scores = collect_2d(tmp_path)
-    assert scores == {0: {"miou_th": 30.625, "iou/chair": 61.25},
-                      1: {"miou_th": 24.0, "iou/chair": 48.0}}
+    assert scores == {
+        0: {"miou_th": 30.625, "iou/chair": 61.25},
+        1: {"miou_th": 24.0, "iou/chair": 48.0},
+    }
     lines = stage2d_table(scores)
     assert lines[0] == "| 2D val | seed 0 | seed 1 |"
     assert "| chair | 61.2 | 48.0 |" in lines and "| bed | – | – |" in lines

@@ -4,6 +4,7 @@ the miniature ablation sweep as 2 parallel jobs that share one 2D stage."""
 from __future__ import annotations
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import hydra
 import pytest
 import submitit
 from hydra import compose, initialize_config_dir
+from prq_checks import assert_consistent_metrics
 from test_pipeline import CONF, TINY
 
 from ablations.report import main as report_main
@@ -110,4 +112,9 @@ def test_miniature_sweep_runs_as_parallel_jobs_sharing_one_2d_stage(tmp_path):
     assert report_main(["--sweep", str(sweep), "--out", str(out)]) == 0
     rows = list(csv.DictReader((out / "runs.csv").open()))
     assert sorted(r["row"] for r in rows) == ["bu", "buol"]
-    assert all(0.0 <= float(r["prq"]) <= 100.0 for r in rows)
+    for job in jobs:
+        assert_consistent_metrics(job / "test_metrics.json")
+    logged = {j.name.split("_", 1)[1]: json.loads((j / "test_metrics.json").read_text())
+              for j in jobs}  # fmt: skip
+    for r in rows:  # the report's PRQ is the run's logged one
+        assert abs(float(r["prq"]) - logged[f"{r['row']}_seed0"]["test/prq"]) < 1e-3, r

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import yaml
 from hydra import compose, initialize_config_dir
+from prq_checks import assert_consistent_metrics
 from test_pipeline import CONF, TINY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,4 +45,5 @@ def test_two_trials_with_fast_dev_run(tmp_path):
     # Each trial returned its val/prq (run() raises when the optimized metric was not logged,
     # and a failed trial fails the sweep); the test split was scored but not optimised.
     assert isinstance(result["best_value"], float) and 0.0 <= result["best_value"] <= 100.0
-    assert all((trial / "test_metrics.json").is_file() for trial in trials)
+    for trial in trials:
+        assert_consistent_metrics(trial / "test_metrics.json")

@@ -7,19 +7,34 @@ import subprocess
 import sys
 from pathlib import Path
 
+from prq_checks import assert_consistent_metrics, predicted_segments
 from test_pipeline import TINY
 
 ROOT = Path(__file__).resolve().parents[1]
 ROWS = ("td_pd_random", "td_pd_category", "bu", "bu_3d", "buol")
 
 
-def test_every_variant_runs_on_the_sparse_backend(tmp_path):
+def test_every_variant_runs_on_the_sparse_backend(tmp_path, lifting_2d):
+    """Every row's 3D stage starts from conftest's ``lifting_2d`` (no 2D stage runs), so BUOL's
+    sparse forward gets lifted voxels and must predict segments."""
     sweep = tmp_path / "sweep"
     command = [
-        sys.executable, "train.py", "-m", "--config-dir", "ablations/conf", "+sweep=ablation",
-        "seed=0", f"+row={','.join(ROWS)}", f"hydra.sweep.dir={sweep}", *TINY,
-        f"paths.root_dir={tmp_path}", f"data.root={tmp_path}/data", "trainer.fast_dev_run=true",
-        f"data.synthetic.default_root={tmp_path}/data", "model.stage3d.model.backend=sparse",
+        sys.executable,
+        "train.py",
+        "-m",
+        "--config-dir",
+        "ablations/conf",
+        "+sweep=ablation",
+        "seed=0",
+        f"+row={','.join(ROWS)}",
+        f"hydra.sweep.dir={sweep}",
+        *TINY,
+        f"paths.root_dir={tmp_path}",
+        f"data.root={tmp_path}/data",
+        "trainer.fast_dev_run=true",
+        f"data.synthetic.default_root={tmp_path}/data",
+        "model.stage3d.model.backend=sparse",
+        f"ckpt_2d={lifting_2d}",
     ]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -27,6 +42,9 @@ def test_every_variant_runs_on_the_sparse_backend(tmp_path):
     assert len(metrics) == len(ROWS)
     for path in metrics:
         values = json.loads(path.read_text())
-        assert 0.0 <= values["test/prq"] <= 100.0, path
+        assert_consistent_metrics(values)
+        if path.parent.name.split("_", 1)[1] == "buol_seed0":
+            assert predicted_segments(values) > 0, path
+    assert sum(p.parent.name.endswith("_buol_seed0") for p in metrics) == 1
     configs = [p.read_text() for p in sweep.glob("*/.hydra/config.yaml")]
     assert len(configs) == len(ROWS) and all("backend: sparse" in c for c in configs)

@@ -6,12 +6,12 @@ the repository, added with ``hydra.searchpath``, exactly as the page shows it.
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
+from prq_checks import assert_consistent_metrics
 from test_pipeline import CONF
 from test_reliability import make_tiny_root, train_py
 
@@ -35,8 +35,12 @@ def example_variant() -> tuple[str, str]:
 
 
 def test_the_shipped_variants_declare_their_assignments():
-    assert declared_variants([CONF]) == {"bu": ("semantic",), "bu_3d": ("semantic",),
-                                         "buol": ("semantic",), "td_pd": ("random", "category")}
+    assert declared_variants([CONF]) == {
+        "bu": ("semantic",),
+        "bu_3d": ("semantic",),
+        "buol": ("semantic",),
+        "td_pd": ("random", "category"),
+    }
     for name in declared_variants([CONF]):
         cfg = _compose(f"model={name}")
         check_variant(cfg.model)  # every shipped variant passes its own check
@@ -45,22 +49,38 @@ def test_the_shipped_variants_declare_their_assignments():
 
 def test_an_impossible_combination_names_the_valid_ones():
     cfg = _compose("model=buol", "assignment=random")
-    expected = (r"model=buol cannot be combined with assignment=random; "
-                r"valid combinations: .*model=td_pd assignment=random\|category")
+    expected = (
+        r"model=buol cannot be combined with assignment=random; "
+        r"valid combinations: .*model=td_pd assignment=random\|category"
+    )
     with pytest.raises(ValueError, match=expected):
         check_variant(cfg.model)
 
 
-@pytest.mark.parametrize(("overrides", "message"), [
-    (["model=bu", "model.stage3d.model.fusion=hadamard"],
-     "fusion=hadamard reads the lifted occupancy, which stage3d.lifting.mode=surface"),
-    (["model=buol", "model.stage3d.grouping=centers3d"], "centers3d needs stage3d.model.center_h"),
-    (["model=buol", "model.stage3d.grouping=channels"], "channels needs stage3d.model.instance_ch"),
-    (["model=td_pd", "model.stage3d.model.instance_channels=9"], "instance_channels=9 must be"),
-    (["model=td_pd", "model.assignments=[random,semantic]"], "semantic does not fit stage3d.lif"),
-    (["model=bu", "model.stage3d.lifting.mode=planes"], "mode=planes is none of"),
-    (["model=bu", "model.stage3d.grouping=voxels"], "grouping=voxels is none of"),
-])
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (
+            ["model=bu", "model.stage3d.model.fusion=hadamard"],
+            "fusion=hadamard reads the lifted occupancy, which stage3d.lifting.mode=surface",
+        ),
+        (
+            ["model=buol", "model.stage3d.grouping=centers3d"],
+            "centers3d needs stage3d.model.center_h",
+        ),
+        (
+            ["model=buol", "model.stage3d.grouping=channels"],
+            "channels needs stage3d.model.instance_ch",
+        ),
+        (["model=td_pd", "model.stage3d.model.instance_channels=9"], "instance_channels=9 must be"),
+        (
+            ["model=td_pd", "model.assignments=[random,semantic]"],
+            "semantic does not fit stage3d.lif",
+        ),
+        (["model=bu", "model.stage3d.lifting.mode=planes"], "mode=planes is none of"),
+        (["model=bu", "model.stage3d.grouping=voxels"], "grouping=voxels is none of"),
+    ],
+)
 def test_switches_that_cannot_work_together_are_refused_at_start(overrides, message):
     cfg = _compose(*overrides)
     with pytest.raises(ValueError, match=re.escape(message)):
@@ -95,18 +115,30 @@ def test_the_fifth_variant_trains_from_an_outside_config_folder(tmp_path_factory
     (myconf / "model" / f"{name}.yaml").write_text(text)
     root = make_tiny_root(tmp_path_factory)
     run = tmp_path / "run"
-    done = train_py(tmp_path, f"hydra.searchpath=[file://{myconf}]", f"model={name}",
-                    "trainer.fast_dev_run=true", f"data.root={root}",
-                    f"data.synthetic.default_root={root}", f"hydra.run.dir={run}")
+    done = train_py(
+        tmp_path,
+        f"hydra.searchpath=[file://{myconf}]",
+        f"model={name}",
+        "trainer.fast_dev_run=true",
+        f"data.root={root}",
+        f"data.synthetic.default_root={root}",
+        f"hydra.run.dir={run}",
+    )
     out, _ = done.communicate(timeout=300)
     assert done.returncode == 0, out[-3000:]
-    metrics = json.loads((run / "test_metrics.json").read_text())
-    assert 0.0 <= metrics["test/prq"] <= 100.0
+    assert_consistent_metrics(run / "test_metrics.json")
     assert f"name: {name}" in (run / ".hydra" / "config.yaml").read_text()
     # the same folder, an assignment the new variant does not declare: refused at start
-    bad = train_py(tmp_path, f"hydra.searchpath=[file://{myconf}]", f"model={name}",
-                   "assignment=random", "trainer.fast_dev_run=true", f"data.root={root}",
-                   f"data.synthetic.default_root={root}", f"hydra.run.dir={tmp_path}/bad")
+    bad = train_py(
+        tmp_path,
+        f"hydra.searchpath=[file://{myconf}]",
+        f"model={name}",
+        "assignment=random",
+        "trainer.fast_dev_run=true",
+        f"data.root={root}",
+        f"data.synthetic.default_root={root}",
+        f"hydra.run.dir={tmp_path}/bad",
+    )
     out, _ = bad.communicate(timeout=300)
     assert bad.returncode != 0
     assert f"model={name} cannot be combined with assignment=random" in out
