@@ -251,9 +251,12 @@ def test_train_default_is_csv_and_wandb_offline_with_tags_and_task_name():
             assert cfg.task_name == entry and cfg.hydra.run.dir.startswith(f"./outputs/{entry}/")
 
 
-def test_predict_takes_ckpt_path_with_ckpt_as_its_alias():
+def test_predict_takes_ckpt_path_with_ckpt_as_its_alias(tmp_path, monkeypatch):
     from buol.predict.config import checkpoint_option
 
+    monkeypatch.chdir(tmp_path)
+    for name in ("a.ckpt", "b.ckpt"):  # checkpoint_option also checks the file exists
+        (tmp_path / name).write_bytes(b"")
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
         new, old, both, none, clash = (compose("predict", overrides=o) for o in (
             ["ckpt_path=a.ckpt"], ["ckpt=a.ckpt"], ["ckpt=a.ckpt", "ckpt_path=a.ckpt"], [],
@@ -262,6 +265,9 @@ def test_predict_takes_ckpt_path_with_ckpt_as_its_alias():
     assert checkpoint_option(none) is None
     with pytest.raises(ValueError, match="ckpt_path=b.ckpt and ckpt=a.ckpt name two checkpoints"):
         checkpoint_option(clash)
+    (tmp_path / "a.ckpt").unlink()
+    with pytest.raises(FileNotFoundError, match="ckpt_path=a.ckpt: no such checkpoint file"):
+        checkpoint_option(new)
 
 
 def test_matterport_experiment_has_the_official_matterport_settings():
