@@ -39,8 +39,22 @@ def test_buol_center_head_is_trained_with_weight_200():
     assert "loss_center3d" in losses and losses["loss_center3d"] > 0
     unit = Loss3D(mask_kernel=9, center_weight=1.0)(out, batch, lifted["mask"])
     torch.testing.assert_close(losses["loss_center3d"], 200 * unit["loss_center3d"])
-    losses["loss_center3d"].backward()
-    assert model.heads["instance"].parameters().__next__().grad is not None
+    head = model.heads["instance"].predict
+    params = [head.weight, head.bias]
+    g200 = torch.autograd.grad(losses["loss_center3d"], params, retain_graph=True)
+    g1 = torch.autograd.grad(unit["loss_center3d"], params)
+    for a, b in zip(g200, g1):
+        torch.testing.assert_close(a, 200 * b)
+    assert (g1[1][:3] == 0).all() and g1[1][3] != 0  # only the center3d output channel
+    # the gradient is the loss's: a central finite difference on that channel's bias
+    eps, loss = 1e-2, Loss3D(mask_kernel=9, center_weight=1.0)
+    with torch.no_grad():
+        sides = []
+        for step in (eps, -2 * eps):
+            head.bias[3] += step
+            sides.append(loss(model(lifted), batch, lifted["mask"])["loss_center3d"])
+        head.bias[3] += eps
+    torch.testing.assert_close((sides[0] - sides[1]) / (2 * eps), g1[1][3], rtol=1e-2, atol=1e-6)
 
 
 def test_paper_experiment_uses_the_official_stem():
