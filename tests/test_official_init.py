@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from test_predict_2d import SMALL_WIDTHS
 
 from buol.official.build import build_stage3d
 from buol.official.init import init_path
@@ -26,23 +27,12 @@ TINY = [
     "trainer.enable_progress_bar=false", "trainer.fast_dev_run=true", "print_config=false",
     "budget.stage3d.batch_size=2",
 ]  # fmt: skip
-SMALL = [
-    "model.stage2d.model.pretrained=null",
-    "model.stage2d.model.semantic_aspp=16", "model.stage2d.model.semantic_project=[8,8,8]",
-    "model.stage2d.model.semantic_decoder=16", "model.stage2d.model.semantic_head=16",
-    "model.stage2d.model.instance_aspp=16", "model.stage2d.model.instance_project=[8,8,8]",
-    "model.stage2d.model.instance_decoder=16", "model.stage2d.model.instance_head=8",
-    "model.stage2d.model.depth_decoder=[64,32,16,16,8]", "model.stage2d.model.depth_mff=4",
-    "model.stage2d.model.depth_head=8",
-    "model.stage3d.model.stem_channels=8", "model.stage3d.model.encoder_channels=[8,8,16,16]",
-    "model.stage3d.model.decoder_channels=[16,8,8]", "model.stage3d.model.skip_channels=[8,8,8]",
-]  # fmt: skip
 
 
 def config(tmp: Path, data_root: Path, *overrides: str):
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF)):
         return compose("train", overrides=[
-            "experiment=front3d_paper", *TINY, *SMALL, f"paths.root_dir={tmp}",
+            "experiment=front3d_paper", *TINY, *SMALL_WIDTHS, f"paths.root_dir={tmp}",
             f"paths.output_dir={tmp}/run", f"data.root={data_root}",
             f"data.synthetic.default_root={data_root}", *overrides])  # fmt: skip
 

@@ -25,9 +25,9 @@ from buol.predict.model import load_stage3d
 from buol.predict.outputs2d import CLASS_NAMES
 from buol.predict.run import predict, resolve_precision
 
-SMALL = [
-    "data.image_size=[160,120]", "data.grid_size=64", "data.voxel_size=0.12",
-    "data.num_planes=20", "model.stage2d.model.pretrained=null",
+# The paper structure at small widths (also test_official_init's).
+SMALL_WIDTHS = [
+    "model.stage2d.model.pretrained=null",
     "model.stage2d.model.semantic_aspp=16", "model.stage2d.model.semantic_project=[8,8,8]",
     "model.stage2d.model.semantic_decoder=16", "model.stage2d.model.semantic_head=16",
     "model.stage2d.model.instance_aspp=16", "model.stage2d.model.instance_project=[8,8,8]",
@@ -36,6 +36,10 @@ SMALL = [
     "model.stage2d.model.depth_head=8",
     "model.stage3d.model.stem_channels=8", "model.stage3d.model.encoder_channels=[8,8,16,16]",
     "model.stage3d.model.decoder_channels=[16,8,8]", "model.stage3d.model.skip_channels=[8,8,8]",
+]  # fmt: skip
+SMALL = [
+    "data.image_size=[160,120]", "data.grid_size=64", "data.voxel_size=0.12",
+    "data.num_planes=20", *SMALL_WIDTHS,
     "meshes=false", "preview=false", "batch_size=1",
     # The random 2D semantic logits are the same at every pixel (one class wins everywhere),
     # so a thing class leaves no room layout; lifting to the frustum still lifts something.
