@@ -54,15 +54,17 @@ checkpoint:
 # Training budget per stage (merged into the trainer config of that stage): the CPU demo of
 # `make train`, sized for about 20 minutes on 2 cores, install and data included (measured:
 # docs/benchmarks.md, "make train").
-# The ablation sweep (ablations/conf/sweep/ablation.yaml) sets its own 2D stage and epochs, hence
-# its own 2D cache key.
-# The 2D model learns from scratch: 2 epochs left every thing class far below 60 % IoU (val thing
-# mIoU 11-14 %, seeds 0-1), 4 gave 76 % (docs/speed2d.md). The 3D stage (sparse backend) passes
-# twice over the 1000 training frames: 250 steps, 3.3x the 75 of before.
+# The ablation sweep (ablations/conf/sweep/ablation.yaml) sets its own 2D epochs, hence its own
+# 2D cache key.
+# The 2D model learns from scratch and its depth decides the walls: at 4 epochs the wall scored
+# 3-5 PRQ, at 7 about 21 (docs/benchmarks.md). The 3D stage (sparse backend) passes twice over
+# the 1000 training frames (250 steps), as in the ablation.
 budget:
   stage2d:
-    max_epochs: 4
-    check_val_every_n_epoch: 1  # val thing mIoU and depth error per epoch (val/* in the logs)
+    max_epochs: 7
+    # Validate after the last epoch only (val thing mIoU and depth error in val_metrics_2d.json):
+    # each pass is about 10 s; check_val_every_n_epoch=1 logs them per epoch.
+    check_val_every_n_epoch: ${.max_epochs}
   stage3d:
     max_epochs: 2
     limit_train_batches: null

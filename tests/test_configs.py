@@ -288,7 +288,7 @@ def test_matterport_experiment_has_the_official_matterport_settings():
 
 
 def test_wide_depth_si_is_the_default_2d_stage_with_only_the_depth_levers_changed():
-    default = OmegaConf.to_container(_compose().model.stage2d)
+    default = OmegaConf.to_container(_compose("model/stage2d=default").model.stage2d)
     cfg = _compose("model/stage2d=wide_depth_si").model.stage2d
     changed = OmegaConf.to_container(cfg)
     levers = {"depth_decoder": [128, 64, 32, 16, 16], "depth_mff": 8, "depth_head": 16,
@@ -301,3 +301,21 @@ def test_wide_depth_si_is_the_default_2d_stage_with_only_the_depth_levers_change
     model = instantiate(cfg.model)
     assert model.depth.up[-1].main[0][0].out_channels == 16
     assert instantiate(cfg.loss).weights["depth_si"] == 5.0
+
+
+@pytest.mark.parametrize("model", sorted(declared_variants([CONF])))
+def test_every_variant_trains_the_wide_depth_2d_stage_for_seven_epochs(model):
+    cfg = _compose(f"model={model}")
+    assert cfg.model.stage2d == _compose(f"model={model}", "model/stage2d=wide_depth_si").model.stage2d
+    assert cfg.model.stage2d.loss.depth_si == 5.0
+    # validated after the last epoch only, whatever the epochs
+    assert OmegaConf.to_container(cfg.budget.stage2d, resolve=True) == {
+        "max_epochs": 7, "check_val_every_n_epoch": 7}
+    longer = _compose(f"model={model}", "budget.stage2d.max_epochs=9").budget.stage2d
+    assert longer.check_val_every_n_epoch == 9
+
+
+@pytest.mark.parametrize("experiment", ["front3d_paper", "matterport_paper"])
+def test_paper_experiments_keep_the_paper_losses(experiment):
+    loss = _compose(f"experiment={experiment}").model.stage2d.loss
+    assert "depth_si" not in loss and loss.depth == 10.0

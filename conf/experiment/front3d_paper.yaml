@@ -8,6 +8,7 @@
 # Fits one 80 GB GPU (trainer=gpu) through the sparse 3D backend and the batch recipe below.
 defaults:
   - override /data: front3d
+  - override /model/stage2d: default  # the paper's losses: no scale-invariant depth term
 model:
   stage2d:
     model:

@@ -1,6 +1,6 @@
 # BU: bottom-up without occupancy-aware lifting (semantics lifted on the predicted surface).
 defaults:
-  - stage2d: default
+  - stage2d: wide_depth_si  # the wider depth decoder + scale-invariant term; model/stage2d=default: the narrower
   - stage3d: default
   - _self_
 name: bu

@@ -1,6 +1,6 @@
 # BU-3D: BU with instances grouped by predicted 3D centers (3D center head, voxel offsets).
 defaults:
-  - stage2d: default
+  - stage2d: wide_depth_si  # the wider depth decoder + scale-invariant term; model/stage2d=default: the narrower
   - stage3d: default
   - _self_
 name: bu_3d

@@ -1,6 +1,6 @@
 # BUOL: occupancy-aware lifting (paper eq. 2-3), 3D refinement, grouping by 2D centers.
 defaults:
-  - stage2d: default
+  - stage2d: wide_depth_si  # the wider depth decoder + scale-invariant term; model/stage2d=default: the narrower
   - stage3d: default
   - _self_
 name: buol

@@ -1,7 +1,7 @@
 # TD-PD: top-down baseline (Dahnert et al. + Panoptic-DeepLab): 2D instance masks lifted into
 # K instance channels; instances are read off the channel argmax.
 defaults:
-  - stage2d: default
+  - stage2d: wide_depth_si  # the wider depth decoder + scale-invariant term; model/stage2d=default: the narrower
   - stage3d: default
   - _self_
 name: td_pd

@@ -7,6 +7,7 @@
 #   python -m ablations.run --jobs 2 +sweep=convergence
 defaults:
   - override /logger: default
+  - override /model/stage2d: default  # the 2D stage its results were measured with
 sweep_name: convergence
 # Its committed results were measured on the dense 3D backend (the default then).
 model:
