@@ -63,7 +63,7 @@ def signed(x: float) -> str:
 
 def seed_gaps(a: str, b: str, metric: str) -> list[str]:
     """Per-seed paired gaps `a - b` of the ablation, as the pages write them (+1.50, −0.80)."""
-    table = runs("")
+    table = runs("earlier3d")
     return [signed(table[(a, s)][metric] - table[(b, s)][metric]) for s in (0, 1, 2)]
 
 
@@ -78,7 +78,7 @@ def ordering(folder: str, claim: str) -> list[str]:
 
 def miou_th() -> list[str]:
     """Val thing mIoU of the three 2D models (the 2D table of `tables.md`)."""
-    text = (RESULTS / "tables.md").read_text()
+    text = (RESULTS / "earlier3d" / "tables.md").read_text()
     return list(
         re.search(r"^\| miou_th \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|", text, re.M).groups()
     )
@@ -88,22 +88,22 @@ def depth_2d() -> list[str]:
     """Val depth error of the three 2D models, as `RUN.md` records them."""
     one = r"seed {} [\d.]+ % / ([\d.]+) m"
     pattern = ", ".join(one.format(s) for s in (0, 1, 2))
-    return list(re.search(pattern, (RESULTS / "RUN.md").read_text()).groups())
+    return list(re.search(pattern, (RESULTS / "earlier3d" / "RUN.md").read_text()).groups())
 
 
 def readme_table() -> list[str]:
     out = []
     for row in ("td_pd_random", "td_pd_category", "bu_3d", "bu", "buol"):
-        out += [pm("", row), f"{float(summary('')[(row, 'prq')]['paper']):.2f}"]
-        th_st = [pm("", row, m) for m in ("prq_th", "prq_st")]
+        out += [pm("earlier3d", row), f"{float(summary('earlier3d')[(row, 'prq')]['paper']):.2f}"]
+        th_st = [pm("earlier3d", row, m) for m in ("prq_th", "prq_st")]
         out += ["–", "–"] if row == "td_pd_category" else th_st
     return out
 
 
 def readme_gap() -> list[str]:
-    buol, bu = (float(summary("")[(row, "prq")]["paper"]) for row in ("buol", "bu"))
+    buol, bu = (float(summary("earlier3d")[(row, "prq")]["paper"]) for row in ("buol", "bu"))
     paper = buol - bu
-    return [ordering("", "occupancy-aware")[0], f"{paper:.2f}"]
+    return [ordering("earlier3d", "occupancy-aware")[0], f"{paper:.2f}"]
 
 
 def readme_2d() -> list[str]:
@@ -118,24 +118,24 @@ def make_train() -> list[str]:
 
 
 def results_gap() -> list[str]:
-    gap = ordering("", "occupancy-aware")
+    gap = ordering("earlier3d", "occupancy-aware")
     return [g.lstrip("+") for g in gap[1:] + gap[:1]]
 
 
 def depth_gain() -> list[str]:
     """BUOL - BU with the 10-epoch 2D models (wide10/), and each row's PRQ gain since."""
-    gains = [mean("", r, "prq") - mean("wide10", r, "prq") for r in ("bu", "buol")]
+    gains = [mean("earlier3d", r, "prq") - mean("wide10", r, "prq") for r in ("bu", "buol")]
     return [ordering("wide10", "occupancy-aware")[0].lstrip("+"), *(f"{g:.2f}" for g in gains)]
 
 
 def geometry() -> list[str]:
-    gap = ordering("geometry", "BUOL > BU")[0].lstrip("+")
-    return [pm("geometry", "bu_gtgeom"), pm("geometry", "buol_gtgeom"), gap]
+    gap = ordering("earlier3d/geometry", "BUOL > BU")[0].lstrip("+")
+    return [pm("earlier3d/geometry", "bu_gtgeom"), pm("earlier3d/geometry", "buol_gtgeom"), gap]
 
 
 def rounding_moves() -> list[str]:
     """Smallest, largest and mean |PRQ change| of a (row, seed) from the pairpath sweep to now."""
-    old, new = runs("pairpath"), runs("")
+    old, new = runs("pairpath"), runs("earlier3d")
     moves = [abs(new[k]["prq"] - old[k]["prq"]) for k in new]
     return [f"{min(moves):.2f}", f"{max(moves):.2f}", f"{statistics.mean(moves):.2f}"]
 
@@ -175,7 +175,9 @@ QUOTES = [
         "README.md",
         rf"\*\*{N} min\*\* on the 2-core",
         "results/RUN.md",
-        lambda: re.findall(r"wall time: ([\d.]+) min", (RESULTS / "RUN.md").read_text()),
+        lambda: re.findall(
+            r"wall time: ([\d.]+) min", (RESULTS / "earlier3d" / "RUN.md").read_text()
+        ),
     ),
     Quote(
         "README.md",
@@ -193,7 +195,9 @@ QUOTES = [
         "README.md",
         rf"BU and BUOL reach {N} and {N} PRQ",
         "results/geometry/summary.csv",
-        lambda: [f"{mean('geometry', r, 'prq'):.2f}" for r in ("bu_gtgeom", "buol_gtgeom")],
+        lambda: [
+            f"{mean('earlier3d/geometry', r, 'prq'):.2f}" for r in ("bu_gtgeom", "buol_gtgeom")
+        ],
     ),
     Quote(
         "README.md",
@@ -222,7 +226,9 @@ QUOTES = [
         R,
         rf"\(PRQ_st {N} against {N}\)",
         "results/geometry/summary.csv",
-        lambda: [f"{mean('geometry', r, 'prq_st'):.2f}" for r in ("bu_gtgeom", "buol_gtgeom")],
+        lambda: [
+            f"{mean('earlier3d/geometry', r, 'prq_st'):.2f}" for r in ("bu_gtgeom", "buol_gtgeom")
+        ],
     ),
     Quote(
         R,
@@ -276,7 +282,7 @@ def test_the_wall_per_seed_averages_to_the_committed_mean():
     text = (ROOT / R).read_text()
     for row, variant in (("bu", "BU"), ("buol", "BUOL")):
         values = re.search(rf"{variant}'s (?:scores )?{F} / {F} / {F}", text).groups()
-        committed = float(summary("", "per_category.csv")[(row, "wall")]["mean"])
+        committed = float(summary("earlier3d", "per_category.csv")[(row, "wall")]["mean"])
         assert abs(statistics.mean(map(float, values)) - committed) < 0.01, (row, values, committed)
 
 
@@ -295,9 +301,9 @@ def test_every_mean_and_std_is_a_committed_one():
 def test_a_drifted_copy_fails(tmp_path):
     """Control: the README with BUOL's PRQ cell moved by 0.04 no longer matches summary.csv."""
     readme = (ROOT / "README.md").read_text()
-    cell = f"**{pm('', 'buol')}**"  # whatever the committed mean and std are
+    cell = f"**{pm('earlier3d', 'buol')}**"  # whatever the committed mean and std are
     assert readme.count(cell) == 1
-    value, std = pm("", "buol").split(" ± ")
+    value, std = pm("earlier3d", "buol").split(" ± ")
     drifted = f"**{float(value) + 0.04:.2f} ± {std}**"
     (tmp_path / "README.md").write_text(readme.replace(cell, drifted))
     assert drifted.strip("*") in quoted(QUOTES[0], tmp_path)
