@@ -47,13 +47,9 @@ def summary(folder: str, name: str = "summary.csv") -> dict[tuple[str, str], dic
         return {(r["row"], r.get("metric") or r["category"]): r for r in csv.DictReader(f)}
 
 
-def mean(folder: str, row: str, metric: str) -> float:
-    return float(summary(folder)[(row, metric)]["mean"])
-
-
-def pm(folder: str, row: str, metric: str = "prq") -> str:
-    """The "mean ± std" of one summary.csv entry, at the pages' two decimals."""
-    r = summary(folder)[(row, metric)]
+def pm(folder: str, row: str, metric: str = "prq", name: str = "summary.csv") -> str:
+    """The "mean ± std" of one summary / per-category entry, at the pages' two decimals."""
+    r = summary(folder, name)[(row, metric)]
     return f"{float(r['mean']):.2f} ± {float(r['std']):.2f}"
 
 
@@ -63,7 +59,7 @@ def signed(x: float) -> str:
 
 def seed_gaps(a: str, b: str, metric: str) -> list[str]:
     """Per-seed paired gaps `a - b` of the ablation, as the pages write them (+1.50, −0.80)."""
-    table = runs("earlier3d")
+    table = runs("")
     return [signed(table[(a, s)][metric] - table[(b, s)][metric]) for s in (0, 1, 2)]
 
 
@@ -78,7 +74,7 @@ def ordering(folder: str, claim: str) -> list[str]:
 
 def miou_th() -> list[str]:
     """Val thing mIoU of the three 2D models (the 2D table of `tables.md`)."""
-    text = (RESULTS / "earlier3d" / "tables.md").read_text()
+    text = (RESULTS / "tables.md").read_text()
     return list(
         re.search(r"^\| miou_th \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|", text, re.M).groups()
     )
@@ -88,22 +84,22 @@ def depth_2d() -> list[str]:
     """Val depth error of the three 2D models, as `RUN.md` records them."""
     one = r"seed {} [\d.]+ % / ([\d.]+) m"
     pattern = ", ".join(one.format(s) for s in (0, 1, 2))
-    return list(re.search(pattern, (RESULTS / "earlier3d" / "RUN.md").read_text()).groups())
+    return list(re.search(pattern, (RESULTS / "RUN.md").read_text()).groups())
 
 
 def readme_table() -> list[str]:
     out = []
     for row in ("td_pd_random", "td_pd_category", "bu_3d", "bu", "buol"):
-        out += [pm("earlier3d", row), f"{float(summary('earlier3d')[(row, 'prq')]['paper']):.2f}"]
-        th_st = [pm("earlier3d", row, m) for m in ("prq_th", "prq_st")]
+        out += [pm("", row), f"{float(summary('')[(row, 'prq')]['paper']):.2f}"]
+        th_st = [pm("", row, m) for m in ("prq_th", "prq_st")]
         out += ["–", "–"] if row == "td_pd_category" else th_st
     return out
 
 
 def readme_gap() -> list[str]:
-    buol, bu = (float(summary("earlier3d")[(row, "prq")]["paper"]) for row in ("buol", "bu"))
+    buol, bu = (float(summary("")[(row, "prq")]["paper"]) for row in ("buol", "bu"))
     paper = buol - bu
-    return [ordering("earlier3d", "occupancy-aware")[0], f"{paper:.2f}"]
+    return [ordering("", "occupancy-aware")[0], f"{paper:.2f}"]
 
 
 def readme_2d() -> list[str]:
@@ -118,23 +114,20 @@ def make_train() -> list[str]:
 
 
 def results_gap() -> list[str]:
-    gap = ordering("earlier3d", "occupancy-aware")
+    gap = ordering("", "occupancy-aware")
     return [g.lstrip("+") for g in gap[1:] + gap[:1]]
 
 
-def depth_gain() -> list[str]:
-    """BUOL - BU with the 10-epoch 2D models (wide10/), and each row's PRQ gain since."""
-    gains = [mean("earlier3d", r, "prq") - mean("wide10", r, "prq") for r in ("bu", "buol")]
-    return [ordering("wide10", "occupancy-aware")[0].lstrip("+"), *(f"{g:.2f}" for g in gains)]
-
-
-def geometry() -> list[str]:
-    gap = ordering("earlier3d/geometry", "BUOL > BU")[0].lstrip("+")
-    return [pm("earlier3d/geometry", "bu_gtgeom"), pm("earlier3d/geometry", "buol_gtgeom"), gap]
+def row_time() -> list[str]:
+    """The shortest and longest row of the quiet seeds 0-1 sweep, as `RUN.md` records them."""
+    return list(
+        re.search(r"([\d.]+)-([\d.]+) min a row", (RESULTS / "RUN.md").read_text()).groups()
+    )
 
 
 def rounding_moves() -> list[str]:
-    """Smallest, largest and mean |PRQ change| of a (row, seed) from the pairpath sweep to now."""
+    """Smallest, largest and mean |PRQ change| of a (row, seed) from the pairpath sweep to the
+    same sweep at 1283553 (earlier3d/, the 3D layers before the official ones)."""
     old, new = runs("pairpath"), runs("earlier3d")
     moves = [abs(new[k]["prq"] - old[k]["prq"]) for k in new]
     return [f"{min(moves):.2f}", f"{max(moves):.2f}", f"{statistics.mean(moves):.2f}"]
@@ -159,7 +152,6 @@ class Quote:
 
 
 N = r"([\d.]+)"
-F = r"(\d+\.\d+)"  # a decimal number, without a full stop that ends a sentence
 PM = r"\**([\d.]+ ± [\d.]+|–)\**"  # a "mean ± std" cell, maybe bold
 TABLE = "".join(
     rf"^\| {re.escape(m)} \| {PM} \| {N} \| {PM} \| {PM} \|\n"
@@ -168,17 +160,18 @@ TABLE = "".join(
 PRIOR = (("BU, band prior", "bu_gt2d"), ("BU, no prior", "bu_gt2d_noprior"))
 PRIOR += (("BUOL, band prior", "buol_gt2d"), ("BUOL, no prior", "buol_gt2d_noprior"))
 SEEDS = r"(\S+) / (\S+) / (\S+)"
+GAPS = " / ".join([r"([+-][\d.]+)"] * 3)  # the per-seed gaps of one ordering
+ORDERINGS = (  # (as docs/results.md names it, the start of its line in tables.md)
+    ("BU > TD-PD", "bottom-up beats top-down"),
+    ("BUOL > TD-PD", "BUOL beats the top-down"),
+    ("semantic lifting > category-sorted instance channels", "semantic lifting beats"),
+    ("category > random channels", "category-sorted beats random"),
+    ("BU > BU-3D", "2D centers group better"),
+)
 R, D = "docs/results.md", "docs/depth2d.md"
 QUOTES = [
     Quote("README.md", TABLE, "results/summary.csv", readme_table),
-    Quote(
-        "README.md",
-        rf"\*\*{N} min\*\* on the 2-core",
-        "results/RUN.md",
-        lambda: re.findall(
-            r"wall time: ([\d.]+) min", (RESULTS / "earlier3d" / "RUN.md").read_text()
-        ),
-    ),
+    Quote("README.md", rf"\*\*{N}-{N} min\*\* two at a time", "results/RUN.md", row_time),
     Quote(
         "README.md",
         r"the smallest \(mean ([+-][\d.]+); paper \+([\d.]+)\)",
@@ -190,14 +183,6 @@ QUOTES = [
         r"reach (\d+) % thing mIoU and a depth error of ([\d.]+) m",
         "RUN.md",
         readme_2d,
-    ),
-    Quote(
-        "README.md",
-        rf"BU and BUOL reach {N} and {N} PRQ",
-        "results/geometry/summary.csv",
-        lambda: [
-            f"{mean('earlier3d/geometry', r, 'prq'):.2f}" for r in ("bu_gtgeom", "buol_gtgeom")
-        ],
     ),
     Quote(
         "README.md",
@@ -213,22 +198,18 @@ QUOTES = [
         lambda: miou_th() + depth_2d(),
     ),
     Quote(R, rf"\+{N} / \+{N} / \+{N} PRQ, mean \+{N} \(paper", "results/tables.md", results_gap),
-    Quote(
-        R,
-        rf"\(`wide10/`\) it was \+{N}; BU gained {N} PRQ from the better depth, BUOL {F}",
-        "wide10/tables.md, summary.csv",
-        depth_gain,
-    ),
-    Quote(R, rf"PRQ_st {SEEDS} \(the floor", "runs.csv", lambda: seed_gaps("buol", "bu", "prq_st")),
+    Quote(R, rf"PRQ_st {SEEDS} against", "runs.csv", lambda: seed_gaps("buol", "bu", "prq_st")),
     Quote(R, rf"PRQ_th {SEEDS} \(paper", "runs.csv", lambda: seed_gaps("buol", "bu", "prq_th")),
-    Quote(R, r"BU reaches (.+?) PRQ, BUOL (.+?); BUOL − BU is \+([\d.]+)", "geometry/", geometry),
+    *(
+        Quote(R, rf"{re.escape(label)} {GAPS}", "tables.md", lambda c=claim: ordering("", c)[1:])
+        for label, claim in ORDERINGS
+    ),
     Quote(
         R,
-        rf"\(PRQ_st {N} against {N}\)",
-        "results/geometry/summary.csv",
-        lambda: [
-            f"{mean('earlier3d/geometry', r, 'prq_st'):.2f}" for r in ("bu_gtgeom", "buol_gtgeom")
-        ],
+        r"\*\*The wall\*\*: BU scores ([\d.]+ ± [\d.]+) PRQ, past the target of 20, "
+        r"BUOL ([\d.]+ ± [\d.]+)",
+        "per_category.csv",
+        lambda: [pm("", r, "wall", "per_category.csv") for r in ("bu", "buol")],
     ),
     Quote(
         R,
@@ -277,15 +258,6 @@ def test_quoted_results_equal_their_home(q):
     assert got == want, f"{q.page} quotes {got}, {q.home} gives {want}"
 
 
-def test_the_wall_per_seed_averages_to_the_committed_mean():
-    """Per-seed wall PRQs are not committed, their mean is (per_category.csv)."""
-    text = (ROOT / R).read_text()
-    for row, variant in (("bu", "BU"), ("buol", "BUOL")):
-        values = re.search(rf"{variant}'s (?:scores )?{F} / {F} / {F}", text).groups()
-        committed = float(summary("earlier3d", "per_category.csv")[(row, "wall")]["mean"])
-        assert abs(statistics.mean(map(float, values)) - committed) < 0.01, (row, values, committed)
-
-
 def test_every_mean_and_std_is_a_committed_one():
     committed = "\n".join(p.read_text() for p in RESULTS.rglob("tables.md"))
     pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -301,9 +273,9 @@ def test_every_mean_and_std_is_a_committed_one():
 def test_a_drifted_copy_fails(tmp_path):
     """Control: the README with BUOL's PRQ cell moved by 0.04 no longer matches summary.csv."""
     readme = (ROOT / "README.md").read_text()
-    cell = f"**{pm('earlier3d', 'buol')}**"  # whatever the committed mean and std are
+    cell = f"**{pm('', 'buol')}**"  # whatever the committed mean and std are
     assert readme.count(cell) == 1
-    value, std = pm("earlier3d", "buol").split(" ± ")
+    value, std = pm("", "buol").split(" ± ")
     drifted = f"**{float(value) + 0.04:.2f} ± {std}**"
     (tmp_path / "README.md").write_text(readme.replace(cell, drifted))
     assert drifted.strip("*") in quoted(QUOTES[0], tmp_path)
