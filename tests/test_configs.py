@@ -306,11 +306,14 @@ def test_wide_depth_si_is_the_default_2d_stage_with_only_the_depth_levers_change
 @pytest.mark.parametrize("model", sorted(declared_variants([CONF])))
 def test_every_variant_trains_the_wide_depth_2d_stage_for_seven_epochs(model):
     cfg = _compose(f"model={model}")
-    assert cfg.model.stage2d == _compose(f"model={model}", "model/stage2d=wide_depth_si").model.stage2d
+    wide = _compose(f"model={model}", "model/stage2d=wide_depth_si")
+    assert cfg.model.stage2d == wide.model.stage2d
     assert cfg.model.stage2d.loss.depth_si == 5.0
     # validated after the last epoch only, whatever the epochs
     assert OmegaConf.to_container(cfg.budget.stage2d, resolve=True) == {
-        "max_epochs": 7, "check_val_every_n_epoch": 7}
+        "max_epochs": 7,
+        "check_val_every_n_epoch": 7,
+    }
     longer = _compose(f"model={model}", "budget.stage2d.max_epochs=9").budget.stage2d
     assert longer.check_val_every_n_epoch == 9
 

@@ -107,9 +107,13 @@ def readme_2d() -> list[str]:
 
 
 def make_train() -> list[str]:
-    """The Zen 3 `make train` row of docs/benchmarks.md: wall time and test PRQ."""
+    """The Zen 5 `make train` row of docs/benchmarks.md: wall time, peak RSS, test PRQ, wall and
+    floor PRQ."""
     text = (ROOT / "docs" / "benchmarks.md").read_text()
-    row = r"433724b, Zen 3[^|]*\| \*\*(\d+ min \d+ s)\*\* \|[^|]*\| \*\*([\d.]+)\*\*"
+    row = (
+        r"Zen 5, bf16-mixed[^|]*\| \*\*(\d+ min \d+ s)\*\* \| \*\*([\d.]+) GB\*\* \| "
+        r"\*\*([\d.]+)\*\* \([^)]*wall ([\d.]+), floor ([\d.]+)\)"
+    )
     return list(re.search(row, text).groups())
 
 
@@ -186,8 +190,8 @@ QUOTES = [
     ),
     Quote(
         "README.md",
-        r"took \*\*(\d+ min \d+ s)\*\* in a fresh clone on the 2-core AMD EPYC Zen 3"
-        r".*?test PRQ of ([\d.]+)",
+        r"took \*\*(\d+ min \d+ s)\*\* in a fresh clone on a 2-core AMD EPYC Zen 5.*?"
+        r"([\d.]+) GB at most.*?test PRQ of \*\*([\d.]+)\*\*:\s+wall ([\d.]+), floor ([\d.]+)",
         "docs/benchmarks.md",
         make_train,
     ),
