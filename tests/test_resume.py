@@ -14,7 +14,10 @@ from test_reliability import make_tiny_root, train_py
 # -------------------------------------------------------------- interrupted and resumed runs
 # 2D stage only: 6 training frames in batches of 2, 3 epochs = 9 optimizer steps; the 2D model
 # has no dropout, so a faithful resume (data order, optimizer, scheduler) is bit-identical.
+# Validation after every epoch (make train's budget validates after the last only): the
+# signal-during-validation test stops in the one after epoch 2.
 STAGE = ["stage=2d", "cache_2d=false", "budget.stage2d.max_epochs=3",
+         "budget.stage2d.check_val_every_n_epoch=1",
          "trainer.limit_val_batches=1", "checkpoint.every_n_train_steps=2",
          "checkpoint.every_n_epochs=null"]  # fmt: skip
 
