@@ -16,28 +16,24 @@ from ablations.report import main as report_main
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_miniature_sweep_end_to_end(tmp_path, lifting_2d):
-    """Both rows start from conftest's ``lifting_2d`` so that BUOL's row lifts voxels."""
+def run_tiny_sweep(tmp_path: Path, rows: list[str], ckpt_2d: Path, *extra: str) -> Path:
+    """The ablation sweep's ``rows`` at seed 0 on tiny data (fast_dev_run), every 3D stage from
+    ``ckpt_2d``; returns the sweep folder."""
     sweep = tmp_path / "sweep"
     command = [
-        sys.executable,
-        "train.py",
-        "-m",
-        "--config-dir",
-        "ablations/conf",
-        "+sweep=ablation",
-        "seed=0",
-        "+row=bu,buol",
-        f"hydra.sweep.dir={sweep}",
-        *TINY,
-        f"paths.root_dir={tmp_path}",
-        f"data.root={tmp_path}/data",
-        "trainer.fast_dev_run=true",
-        f"data.synthetic.default_root={tmp_path}/data",
-        f"ckpt_2d={lifting_2d}",
-    ]
+        sys.executable, "train.py", "-m", "--config-dir", "ablations/conf", "+sweep=ablation",
+        "seed=0", f"+row={','.join(rows)}", f"hydra.sweep.dir={sweep}", *TINY,
+        f"paths.root_dir={tmp_path}", f"data.root={tmp_path}/data", "trainer.fast_dev_run=true",
+        f"data.synthetic.default_root={tmp_path}/data", *extra, f"ckpt_2d={ckpt_2d}",
+    ]  # fmt: skip
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
+    return sweep
+
+
+def test_miniature_sweep_end_to_end(tmp_path, lifting_2d):
+    """Both rows start from conftest's ``lifting_2d`` so that BUOL's row lifts voxels."""
+    sweep = run_tiny_sweep(tmp_path, ["bu", "buol"], lifting_2d)
     logged = {p.parent.name.split("_", 1)[1]: json.loads(p.read_text())
               for p in sweep.glob("*/test_metrics.json")}  # fmt: skip
     assert sorted(logged) == ["bu_seed0", "buol_seed0"]

@@ -3,41 +3,17 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 from prq_checks import assert_consistent_metrics, predicted_segments
-from test_pipeline import TINY
+from test_ablations import run_tiny_sweep
 
-ROOT = Path(__file__).resolve().parents[1]
 ROWS = ("td_pd_random", "td_pd_category", "bu", "bu_3d", "buol")
 
 
 def test_every_variant_runs_on_the_sparse_backend(tmp_path, lifting_2d):
     """Every row's 3D stage starts from conftest's ``lifting_2d`` (no 2D stage runs), so BUOL's
     sparse forward gets lifted voxels and must predict segments."""
-    sweep = tmp_path / "sweep"
-    command = [
-        sys.executable,
-        "train.py",
-        "-m",
-        "--config-dir",
-        "ablations/conf",
-        "+sweep=ablation",
-        "seed=0",
-        f"+row={','.join(ROWS)}",
-        f"hydra.sweep.dir={sweep}",
-        *TINY,
-        f"paths.root_dir={tmp_path}",
-        f"data.root={tmp_path}/data",
-        "trainer.fast_dev_run=true",
-        f"data.synthetic.default_root={tmp_path}/data",
-        "model.stage3d.model.backend=sparse",
-        f"ckpt_2d={lifting_2d}",
-    ]
-    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=900)
-    assert done.returncode == 0, done.stderr[-3000:]
+    sweep = run_tiny_sweep(tmp_path, list(ROWS), lifting_2d, "model.stage3d.model.backend=sparse")
     metrics = sorted(sweep.glob("*/test_metrics.json"))
     assert len(metrics) == len(ROWS)
     for path in metrics:
