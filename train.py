@@ -4,21 +4,17 @@ Runs the 2D stage (reused from the cache when a checkpoint trained with the same
 exists), the 3D stage with the 2D model frozen, then the test split, and prints the PRQ table.
 """
 
-import os
+# OpenMP keeps its default wait policy (idle threads spin briefly, then sleep): PASSIVE, set
+# here before, slowed the 2D training step and did not speed up the 3D stage (docs/speed2d.md).
+import hydra
+from omegaconf import DictConfig
 
-# Idle OpenMP threads sleep instead of spinning: with loader processes on the same two cores,
-# spinning threads burned ~5x the CPU time of the work itself (measured on the 3D model).
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import hydra  # noqa: E402
-from omegaconf import DictConfig  # noqa: E402
-
-from buol.atomic import LockTimeout  # noqa: E402
-from buol.data.dataset import FrameLoadError  # noqa: E402
-from buol.data.io import DataError, original_message  # noqa: E402
-from buol.data.synthetic.root import DatasetMismatch  # noqa: E402
-from buol.pipeline import run  # noqa: E402
-from buol.safe_load import CheckpointError  # noqa: E402
+from buol.atomic import LockTimeout
+from buol.data.dataset import FrameLoadError
+from buol.data.io import DataError, original_message
+from buol.data.synthetic.root import DatasetMismatch
+from buol.pipeline import run
+from buol.safe_load import CheckpointError
 
 USER_ERRORS = (DataError, DatasetMismatch, FrameLoadError, FileNotFoundError, LockTimeout,
                CheckpointError)

@@ -1,7 +1,7 @@
 """Training-step time of the 2D model + losses at the CPU default: NHWC against NCHW, 32-true
 against bf16-mixed autocast, or the default depth decoder against one twice as wide.
 
-Usage: ``OMP_WAIT_POLICY=PASSIVE python benchmarks/model2d.py [--batch 8] [--steps 4] [--fp32]
+Usage: ``python benchmarks/model2d.py [--batch 8] [--steps 4] [--fp32]
 [--compare layout|precision|depth-width]``. Both arms are timed in one process, alternating
 step by step, so machine noise hits both alike; the ratio is the figure to quote
 (``Model2D(channels_last=...)``, default True; ``--compare precision``: NHWC in float32 and

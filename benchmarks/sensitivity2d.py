@@ -18,20 +18,17 @@ from __future__ import annotations
 
 import argparse
 import copy
-import os
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+from torch.utils.data import default_collate
 
-import torch  # noqa: E402
-from hydra import compose, initialize_config_dir  # noqa: E402
-from hydra.utils import instantiate  # noqa: E402
-from omegaconf import OmegaConf  # noqa: E402
-from torch.utils.data import default_collate  # noqa: E402
-
-import buol.precision  # noqa: E402, F401 - registers ${buol.precision:}
-from buol.lit.common import total_loss  # noqa: E402
-from buol.lit.frozen2d import model_spec  # noqa: E402
+import buol.precision  # noqa: F401 - registers ${buol.precision:}
+from buol.lit.common import total_loss
+from buol.lit.frozen2d import model_spec
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 ARMS = {"adam": {}, "adam-eps1e-6": {"eps": 1e-6}, "warmup": {"warmup": 100},

@@ -37,18 +37,16 @@ import statistics
 import time
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as train.py
+import lightning as L
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
 
-import lightning as L  # noqa: E402
-import torch  # noqa: E402
-from hydra import compose, initialize_config_dir  # noqa: E402
-from hydra.utils import instantiate  # noqa: E402
-from omegaconf import OmegaConf  # noqa: E402
-
-import buol.data.dataset as dataset_module  # noqa: E402
-import buol.precision  # noqa: E402, F401 - registers ${buol.precision:}
-from buol.lit.common import total_loss  # noqa: E402
-from buol.lit.frozen2d import model_spec  # noqa: E402
+import buol.data.dataset as dataset_module
+import buol.precision  # noqa: F401 - registers ${buol.precision:}
+from buol.lit.common import total_loss
+from buol.lit.frozen2d import model_spec
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 ARMS = ("old", "new", "model")
