@@ -57,7 +57,7 @@ checkpoint:
 # The ablation sweep (ablations/conf/sweep/ablation.yaml) sets its own 2D epochs, hence its own
 # 2D cache key.
 # The 2D model learns from scratch and its depth decides the walls: at 4 epochs the wall scored
-# 3-5 PRQ, at 7 about 21 (docs/benchmarks.md). The 3D stage (sparse backend) passes twice over
+# 3-5 PRQ, at 7 17-21 (docs/benchmarks.md). The 3D stage (sparse backend) passes twice over
 # the 1000 training frames (250 steps), as in the ablation.
 budget:
   stage2d:
